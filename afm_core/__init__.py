@@ -1,0 +1,1 @@
+"""ModeWatch core library: physics, messages, keys, features and model, with no I/O loops."""

@@ -1,0 +1,228 @@
+"""``afm``: the one command of ModeWatch. ``afm --help`` lists the subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+from importlib.metadata import PackageNotFoundError, version
+
+from afm_core.config import ConfigError, layered
+
+EPILOG = "Run 'afm COMMAND --help' for a command's options."
+
+
+def software_version() -> str:
+    try:
+        return version("modewatch")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def _progress(quiet: bool) -> Callable[[str, int], Callable[[int], None] | None]:
+    """A factory of tqdm progress callbacks on stderr (silent with --quiet)."""
+
+    def make(label: str, total: int) -> Callable[[int], None] | None:
+        if quiet:
+            return None
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc=label, unit="step", file=sys.stderr, leave=False)
+
+        def update(n: int) -> None:
+            bar.update(n)
+            if bar.n >= bar.total:
+                bar.close()
+
+        return update
+
+    return make
+
+
+def add_sim_params(p: argparse.ArgumentParser) -> None:
+    """The flags that choose simulator parameters, shared by every command that simulates."""
+    from afm_core.sim.params import PRESETS
+
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="dataset1",
+        help="parameter preset (paper Fig. 2): dataset1 K2=39.739 K3=294, "
+        "dataset2 K2=37.739 K3=300 (default: %(default)s)",
+    )
+    p.add_argument(
+        "--config", metavar="FILE.toml", help="TOML file of parameters ([sim] table or top level)"
+    )
+    p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override one parameter, repeatable: y=0.0041, K2=37.7, Q=300,600,900, "
+        "modulus_gpa=1.1, tip_sample=false",
+    )
+    p.add_argument(
+        "--y", type=float, help="drive amplitude in gaps (default: the preset's largest)"
+    )
+
+
+def sim_params(args: argparse.Namespace):
+    from afm_core.sim.params import SimParams, preset
+
+    sets = list(args.sets) + ([f"y={args.y}"] if args.y is not None else [])
+    return layered(SimParams, preset(args.preset), args.config, sets, table="sim")
+
+
+def _cmd_sim_sweep(args: argparse.Namespace) -> int:
+    from afm_core.sim.sweep import run_sweep, sweep_omegas
+    from afm_core.sim.truth import sweep_summary
+
+    params = sim_params(args)
+    scale = 1e3 / params.f0_hz if args.khz else 1.0
+    omegas = sweep_omegas(args.start * scale, args.stop * scale, args.step * scale)
+    n = len(omegas) * (2 if args.direction == "both" else 1)
+    t = time.perf_counter()
+    result = run_sweep(
+        params,
+        omegas,
+        args.direction,
+        args.points,
+        method=args.method,
+        progress=_progress(args.quiet)("sweep", n),
+    )
+    seconds = time.perf_counter() - t
+    result.save(args.out)
+    summary = sweep_summary(result)
+    summary.update(out=str(args.out), seconds=round(seconds, 3), f0_hz=params.f0_hz)
+    if args.plot:
+        from afm_core.sim.plot import fig2
+
+        summary["plot"] = str(fig2(result, args.plot, args.plot_y))
+    print(json.dumps(summary, indent=2))
+    unresolved = int((result.period == 0).sum())
+    if unresolved:
+        print(f"warning: {unresolved} steps did not settle to a periodic orbit", file=sys.stderr)
+    return 0
+
+
+def _cmd_bench_sim(args: argparse.Namespace) -> int:
+    from afm_core.bench import bench_sim
+
+    out = bench_sim(
+        steps=args.steps,
+        points_per_period=args.points,
+        params=sim_params(args),
+        baseline=not args.no_baseline,
+        progress=_progress(args.quiet),
+    )
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def _group(sub, name: str, help: str):
+    """A command that only holds subcommands (``afm sim ...``); returns their subparsers."""
+    group = sub.add_parser(name, help=help, description=help, epilog=EPILOG)
+    return group.add_subparsers(dest=f"{name}_command", metavar="SUBCOMMAND", required=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="afm",
+        description="ModeWatch: live recognition of modal interaction in tapping-mode AFM.",
+        epilog=EPILOG,
+    )
+    parser.add_argument("--version", action="version", version=f"afm {software_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    sim_sub = _group(sub, "sim", "the three-mode cantilever simulator")
+    sw = sim_sub.add_parser(
+        "sweep",
+        help="steady orbits over a forward/backward drive-frequency sweep",
+        description="Compute steady-state orbits of Eq. (1) at every drive frequency of a "
+        "sweep, each step continued from the previous one (hysteresis appears), and save "
+        "orbits and truth to .npz. Frequencies are Omega = f / f0 unless --khz.",
+    )
+    add_sim_params(sw)
+    sw.add_argument(
+        "--start", type=float, default=0.97, help="first drive frequency (default: %(default)s)"
+    )
+    sw.add_argument(
+        "--stop", type=float, default=1.07, help="last drive frequency (default: %(default)s)"
+    )
+    sw.add_argument(
+        "--step", type=float, default=0.0005, help="frequency step (default: %(default)s)"
+    )
+    sw.add_argument(
+        "--khz", action="store_true", help="--start/--stop/--step are in kHz, not Omega"
+    )
+    sw.add_argument(
+        "--direction",
+        choices=["forward", "backward", "both"],
+        default="both",
+        help="both = forward, then backward from where forward ended (default)",
+    )
+    sw.add_argument(
+        "--points",
+        type=int,
+        default=1500,
+        help="samples per drive period in the output (1500 = 250 MHz at 166 kHz; default)",
+    )
+    sw.add_argument("--out", default="sweep.npz", help="output .npz (default: %(default)s)")
+    sw.add_argument("--plot", metavar="FILE.png", help="draw the paper's Fig. 2 for this sweep")
+    sw.add_argument(
+        "--plot-y",
+        choices=["min-deflection", "amplitude"],
+        default="min-deflection",
+        help="vertical axis of the plot (default: %(default)s)",
+    )
+    sw.add_argument(
+        "--method",
+        choices=["newton", "march"],
+        default="newton",
+        help="newton: Newton on the period map with time marching behind it (default); "
+        "march: time marching only (slow reference)",
+    )
+    sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    sw.set_defaults(func=_cmd_sim_sweep)
+
+    bench_sub = _group(sub, "bench", "benchmarks, printed as JSON")
+    bs = bench_sub.add_parser(
+        "sim",
+        help="time a forward-and-backward sweep (target: 200 steps at 1500 points in <= 30 s)",
+        description="Times a 200-step forward-and-backward sweep at 1500 points a period, "
+        "beside the same sweep by plain time marching, measured in the same run.",
+    )
+    add_sim_params(bs)
+    bs.add_argument(
+        "--steps",
+        type=int,
+        default=200,
+        help="frequency steps per direction (default: %(default)s)",
+    )
+    bs.add_argument(
+        "--points", type=int, default=1500, help="points per period (default: %(default)s)"
+    )
+    bs.add_argument("--no-baseline", action="store_true", help="skip the time-marching baseline")
+    bs.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    bs.set_defaults(func=_cmd_bench_sim)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, ValueError) as exc:
+        print(f"afm: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("afm: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

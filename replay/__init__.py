@@ -1,0 +1,1 @@
+"""MCAP in and out: recording, replay and offline re-analysis of ModeWatch runs."""

@@ -1,0 +1,1 @@
+"""Thin processes around the pure nodes of :mod:`afm_core`: settings -> session -> node -> loop."""
