@@ -41,8 +41,10 @@ def _progress(quiet: bool) -> Callable[[str, int], Callable[[int], None] | None]
     return make
 
 
-def add_sim_params(p: argparse.ArgumentParser) -> None:
-    """The flags that choose simulator parameters, shared by every command that simulates."""
+def add_sim_params(p: argparse.ArgumentParser, config_flag: str = "--config") -> None:
+    """The flags that choose simulator parameters, shared by every command that simulates.
+
+    Services spell the TOML flag ``--sim-config``: their ``-c/--config`` is Zenoh's."""
     from afm_core.sim.params import PRESETS
 
     p.add_argument(
@@ -53,7 +55,10 @@ def add_sim_params(p: argparse.ArgumentParser) -> None:
         "dataset2 K2=37.739 K3=300 (default: %(default)s)",
     )
     p.add_argument(
-        "--config", metavar="FILE.toml", help="TOML file of parameters ([sim] table or top level)"
+        config_flag,
+        dest="sim_config",
+        metavar="FILE.toml",
+        help="TOML file of parameters ([sim] table or top level)",
     )
     p.add_argument(
         "--set",
@@ -73,7 +78,7 @@ def sim_params(args: argparse.Namespace):
     from afm_core.sim.params import SimParams, preset
 
     sets = list(args.sets) + ([f"y={args.y}"] if args.y is not None else [])
-    return layered(SimParams, preset(args.preset), args.config, sets, table="sim")
+    return layered(SimParams, preset(args.preset), args.sim_config, sets, table="sim")
 
 
 def _cmd_sim_sweep(args: argparse.Namespace) -> int:
@@ -126,6 +131,14 @@ def _group(sub, name: str, help: str):
     """A command that only holds subcommands (``afm sim ...``); returns their subparsers."""
     group = sub.add_parser(name, help=help, description=help, epilog=EPILOG)
     return group.add_subparsers(dest=f"{name}_command", metavar="SUBCOMMAND", required=True)
+
+
+def _cmd_schemas(args: argparse.Namespace) -> int:
+    from afm_core.messages import SCHEMA_DIR, write_schemas
+
+    for path in write_schemas(args.write or SCHEMA_DIR):
+        print(path)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -188,6 +201,14 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sw.set_defaults(func=_cmd_sim_sweep)
 
+    _add_services(sub)
+    sc = sub.add_parser(
+        "schemas",
+        help="write the JSON Schema of every message (afm_core/schemas/ by default)",
+        description="Regenerate the committed JSON Schemas from the message models.",
+    )
+    sc.add_argument("--write", metavar="DIR", help="write them here instead")
+    sc.set_defaults(func=_cmd_schemas)
     bench_sub = _group(sub, "bench", "benchmarks, printed as JSON")
     bs = bench_sub.add_parser(
         "sim",
@@ -211,7 +232,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Services runnable as ``afm NAME ...`` (each also as ``python -m services.MODULE``);
+#: their own parsers take the rest of the command line.
+SERVICES = {
+    "fpga-sim": ("services.fpga_sim", "the simulated FPGA: raw chunks, truth, control"),
+    "featurizer": ("services.featurizer", "ring-buffer featurizer: periods and windows"),
+}
+
+
+def _add_services(sub) -> None:
+    for name, (_, help) in SERVICES.items():
+        sub.add_parser(name, help=help, add_help=False)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in SERVICES:
+        import importlib
+
+        return importlib.import_module(SERVICES[argv[0]][0]).cli(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -31,3 +31,28 @@ def forward(r: SweepResult) -> np.ndarray:
 def backward(r: SweepResult) -> np.ndarray:
     """Backward steps, reordered to ascending frequency like the forward ones."""
     return np.flatnonzero(r.direction == -1)[::-1]
+
+
+@pytest.fixture(scope="session")
+def small_table():
+    """Steady orbits of a short dataset1 sweep around the tapping branch."""
+    from afm_core.messages import SweepPlan
+    from afm_core.sim.fpga import build_table
+
+    plan = SweepPlan(start_hz=165e3, stop_hz=167e3, step_hz=500, dwell_s=1e-3, repeats=1)
+    return plan, build_table(preset("dataset1"), plan, 1500)
+
+
+def raw_payloads(table, plan, n_chunks=None, **adc):
+    """Encoded raw chunks of the emulator playing ``table`` (all of its plan by default)."""
+    from afm_core import keys
+    from afm_core.messages import encode
+    from afm_core.sim.fpga import AdcConfig, FpgaEmulator
+
+    emu = FpgaEmulator(table, AdcConfig(**{"chunk_samples": 65536, **adc}), plan, "sim0", "run1")
+    out = []
+    while not emu.done and (n_chunks is None or len(out) < n_chunks):
+        for name, msg, arrays in emu.step(0):
+            if name == keys.RAW:
+                out.append((msg, arrays, encode(msg, arrays)))
+    return out

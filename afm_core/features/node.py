@@ -1,0 +1,286 @@
+"""The featurizer node: raw chunks in, per-period scalars and thinned windows out.
+
+Pure: no I/O, no clock (the publish time of its outputs comes with each call). Every
+period of the stream is measured; only the window stream is thinned, one window every
+``thin`` periods (period_index % thin == 0), and the messages say so.
+
+Periods are cut at drive phase 0, from the drive phase and frequency each chunk carries;
+a chunk that carries no phase falls back to upward crossings of the deflection's mean
+with hysteresis. A gap in sequence numbers or sample indices restarts the buffer (no
+period spans a gap); a malformed chunk is rejected with a reason and counted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable
+from typing import Annotated
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.features.kernels import (
+    Derivative,
+    counts_to_nm,
+    harmonic_matrix,
+    period_scalars,
+    upward_crossings,
+)
+from afm_core.features.ring import RingBuffer, RingOverflowError
+
+Output = tuple[str, m.Message, dict[str, np.ndarray]]
+
+
+class FeaturizerConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    points_per_period: Annotated[
+        int, Field(description="Points per resampled window (the model's input length)", ge=16)
+    ] = 300
+    thin: Annotated[
+        int,
+        Field(description="One window every `thin` periods (166 kHz / 100 = 1660 windows/s)", ge=1),
+    ] = 100
+    n_bins: Annotated[int, Field(description="Phase bins per period for scalars", ge=16)] = 128
+    harmonic_orders: Annotated[list[int], Field(description="Harmonics to measure")] = [1, 2, 6, 17]
+    savgol_window: Annotated[int, Field(description="Savitzky-Golay window, samples")] = 31
+    savgol_order: Annotated[int, Field(description="Savitzky-Golay polynomial order")] = 5
+    capacity: Annotated[int, Field(description="Ring buffer capacity, samples", ge=4096)] = (
+        2 * 262144 + 16384
+    )
+    hysteresis: Annotated[
+        float,
+        Field(
+            description="Zero-crossing fallback: hysteresis as a fraction of the amplitude", gt=0
+        ),
+    ] = 0.1
+
+
+class FeaturizerNode:
+    """``process(payload, t_ns) -> list[(key name, message, arrays)]``; counts in ``counters``."""
+
+    def __init__(
+        self,
+        config: FeaturizerConfig | None = None,
+        on_reject: Callable[[str, str], None] | None = None,
+    ) -> None:
+        self.config = c = config or FeaturizerConfig()
+        self.counters: Counter[str] = Counter()
+        self.on_reject = on_reject or (lambda reason, detail: None)
+        self.ring = RingBuffer(c.capacity)
+        self.deriv = Derivative(c.savgol_window, c.savgol_order)
+        harm = harmonic_matrix(c.n_bins, c.harmonic_orders)
+        self._harm_re, self._harm_im = (
+            np.ascontiguousarray(harm.real),
+            np.ascontiguousarray(harm.imag),
+        )
+        self._margin = self.deriv.half + 3
+        self._run: str | None = None
+        self._seq_out = {keys.PERIODS: 0, keys.WINDOWS: 0}
+        self._restart_state()
+
+    # --- state -------------------------------------------------------------------
+    def _restart_state(self) -> None:
+        self._last_seq: int | None = None  # last accepted seq of this run
+        self._expect_sample: int | None = None
+        self._rate: float | None = None
+        self._calib: tuple[float, float] | None = None
+        self._bounds: list[float] = []  # absolute positions of drive phase 0 not yet closed
+        self._armed = False
+        self._cut: str | None = None
+
+    def _new_run(self, run_id: str) -> None:
+        self._run = run_id
+        self._restart_state()
+        self._period = 0  # index of the period that the first pending boundary starts
+        self._seq_out = {keys.PERIODS: 0, keys.WINDOWS: 0}
+
+    def _restart_buffer(self, at: int) -> None:
+        self.ring.reset(at)
+        self._bounds = []
+        self._armed = False
+
+    def _reject(self, reason: str, detail: str) -> list[Output]:
+        self.counters["rejected"] += 1
+        self.counters[f"rejected_{reason}"] += 1
+        self.on_reject(reason, detail)
+        return []
+
+    # --- entry points ------------------------------------------------------------
+    def process_payload(self, payload: bytes, t_ns: int) -> list[Output]:
+        """Decode and process one raw payload; malformed ones are counted, never raised."""
+        self.counters["chunks_in"] += 1
+        try:
+            d = m.decode(payload, expect=m.RawChunk)
+        except m.MessageError as exc:
+            return self._reject(exc.reason, str(exc))
+        return self.process(d.msg, d.arrays["samples"], t_ns)
+
+    def process(self, chunk: m.RawChunk, samples: np.ndarray, t_ns: int) -> list[Output]:
+        c = self.config
+        if chunk.run_id != self._run:
+            self._new_run(chunk.run_id)
+        if self._rate is not None and chunk.sample_rate_hz != self._rate:
+            return self._reject(
+                "sample_rate_change", f"{chunk.sample_rate_hz} Hz in a {self._rate} Hz run"
+            )
+        calib = (chunk.volts_per_lsb, chunk.nm_per_volt)
+        if self._calib is not None and calib != self._calib:
+            return self._reject("calibration_change", f"{calib} after {self._calib}")
+        if chunk.n_samples > c.capacity - 4 * self._margin - 4096:
+            return self._reject("too_large", f"{chunk.n_samples} samples, capacity {c.capacity}")
+        if self._last_seq is not None and chunk.seq <= self._last_seq:
+            return self._reject("out_of_order", f"seq {chunk.seq} after {self._last_seq}")
+        if self._expect_sample is not None and chunk.first_sample < self._expect_sample:
+            return self._reject(
+                "overlap", f"first sample {chunk.first_sample} before {self._expect_sample}"
+            )
+        cut = "zero_crossing" if chunk.drive_phase_rad is None else "drive_phase"
+        gap = self._last_seq is not None and (
+            chunk.seq != self._last_seq + 1 or chunk.first_sample != self._expect_sample
+        )
+        if gap:
+            self.counters["gaps"] += 1
+            self.counters["samples_lost"] += chunk.first_sample - (self._expect_sample or 0)
+        if gap or self._last_seq is None or cut != self._cut:
+            self._restart_buffer(chunk.first_sample)
+        scale = np.float32(chunk.volts_per_lsb * chunk.nm_per_volt)
+        try:
+            room = self.ring.reserve(chunk.n_samples)
+        except RingOverflowError as exc:  # unreachable given the size check; kept honest
+            return self._reject("too_large", str(exc))
+        limit = 2 ** (chunk.adc_bits - 1)
+        bad = counts_to_nm(samples, scale, limit, room)
+        if bad:  # nothing committed: the next chunk finds a gap and restarts the buffer
+            return self._reject(
+                "out_of_range", f"{bad} counts beyond +-{limit} ({chunk.adc_bits} bits)"
+            )
+        self.ring.commit(chunk.n_samples)
+        self._rate, self._calib, self._cut = chunk.sample_rate_hz, calib, cut
+        self._last_seq = chunk.seq
+        self._expect_sample = chunk.first_sample + chunk.n_samples
+        self.counters["chunks_ok"] += 1
+        self.counters["samples_in"] += chunk.n_samples
+        if cut == "drive_phase":
+            self._bounds.extend(self._phase_bounds(chunk))
+        else:
+            self._bounds.extend(self._crossing_bounds(chunk))
+        return self._emit(chunk, t_ns)
+
+    # --- period boundaries -----------------------------------------------------------
+    def _phase_bounds(self, chunk: m.RawChunk) -> np.ndarray:
+        length = chunk.sample_rate_hz / chunk.drive_frequency_hz  # samples a period
+        first = (-chunk.drive_phase_rad) % (2 * math.pi) / (2 * math.pi) * length
+        n = math.floor((chunk.n_samples - first) / length - 1e-12) + 1
+        return chunk.first_sample + first + length * np.arange(max(n, 0))
+
+    def _crossing_bounds(self, chunk: m.RawChunk) -> np.ndarray:
+        # the new samples and the one before them, so a crossing between chunks is found
+        prev = 1 if len(self.ring) > chunk.n_samples else 0
+        x = self.ring.view()[-chunk.n_samples - prev :]
+        coarse = x[::16]
+        level = float(coarse.mean())
+        amp = float(np.percentile(coarse, 99) - np.percentile(coarse, 1)) / 2
+        out = np.empty(chunk.n_samples // 8 + 1)
+        n, self._armed = upward_crossings(x, level, self.config.hysteresis * amp, self._armed, out)
+        return chunk.first_sample - prev + out[:n]
+
+    # --- outputs ---------------------------------------------------------------------
+    def _emit(self, chunk: m.RawChunk, t_ns: int) -> list[Output]:
+        c = self.config
+        ring = self.ring
+        start, end = ring.start, ring.end
+        b = np.asarray(self._bounds)
+        # a period needs the derivative's margin on both sides inside the buffer
+        usable = b[(b - self._margin >= start)]
+        if usable.size < len(b):  # right after a (re)start: no room before the first period
+            self.counters["periods_skipped"] += len(b) - usable.size
+            self._period += len(b) - usable.size
+        closed = usable[usable + self._margin <= end]
+        outputs: list[Output] = []
+        if closed.size >= 2:
+            x = ring.view()
+            rel = closed - start
+            n_per = closed.size - 1
+            amp = np.empty(n_per, dtype=np.float32)
+            low = np.empty(n_per, dtype=np.float32)
+            mean = np.empty(n_per, dtype=np.float32)
+            harm = np.empty((n_per, len(c.harmonic_orders)), dtype=np.float32)
+            period_scalars(x, rel, c.n_bins, self._harm_re, self._harm_im, amp, low, mean, harm)
+            index = self._period + np.arange(n_per, dtype=np.int64)
+            freq = chunk.sample_rate_hz / np.diff(closed)
+            scalars = m.PeriodScalars.make(
+                instrument=chunk.instrument,
+                run_id=chunk.run_id,
+                seq=self._next(keys.PERIODS),
+                t_ns=t_ns,
+                source_seq=chunk.seq,
+                n_periods=n_per,
+                sample_rate_hz=chunk.sample_rate_hz,
+                harmonic_orders=list(c.harmonic_orders),
+                cut=self._cut,
+            )
+            outputs.append(
+                (
+                    keys.PERIODS,
+                    scalars,
+                    {
+                        "period_index": index,
+                        "start_sample": closed[:-1],
+                        "drive_frequency_hz": freq,
+                        "amplitude_nm": amp,
+                        "min_deflection_nm": low,
+                        "mean_deflection_nm": mean,
+                        "harmonics_nm": harm,
+                    },
+                )
+            )
+            self.counters["periods_out"] += n_per
+            pick = np.flatnonzero(index % c.thin == 0)
+            if pick.size:
+                wins = np.stack(
+                    [
+                        self.deriv.window_at(
+                            x, rel[k], rel[k + 1], c.points_per_period, chunk.sample_rate_hz
+                        )
+                        for k in pick
+                    ]
+                )
+                windows = m.PeriodWindows.make(
+                    instrument=chunk.instrument,
+                    run_id=chunk.run_id,
+                    seq=self._next(keys.WINDOWS),
+                    t_ns=t_ns,
+                    source_seq=chunk.seq,
+                    n_windows=int(pick.size),
+                    points_per_period=c.points_per_period,
+                    thin=c.thin,
+                    derivative=self.deriv.describe(),
+                )
+                outputs.append(
+                    (
+                        keys.WINDOWS,
+                        windows,
+                        {
+                            "period_index": index[pick],
+                            "start_sample": closed[pick],
+                            "drive_frequency_hz": freq[pick],
+                            "windows": wins,
+                        },
+                    )
+                )
+                self.counters["windows_out"] += int(pick.size)
+            self._period += n_per
+            usable = usable[n_per:]
+        self._bounds = usable.tolist()
+        keep = (usable[0] if usable.size else end) - self._margin - 1
+        ring.consume(math.floor(keep))
+        return outputs
+
+    def _next(self, name: str) -> int:
+        seq = self._seq_out[name]
+        self._seq_out[name] = seq + 1
+        return seq

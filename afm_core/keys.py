@@ -1,0 +1,61 @@
+"""Key expressions: ``afm/<instrument>/<name>``. No other module spells a key.
+
+| name | payload | who publishes |
+|---|---|---|
+| raw | binary RawChunk: int16 ADC counts | fpga_sim |
+| truth | JSON Truth, one per sweep step (simulation only) | fpga_sim |
+| run/start, run/stop | JSON RunStart / RunStop | fpga_sim |
+| control | JSON ControlRequest -> ControlReply (a queryable) | fpga_sim answers |
+| periods | binary PeriodScalars: every period of a chunk | featurizer |
+| windows | binary PeriodWindows: u and u-dot of every k-th period | featurizer |
+| status/<service> | JSON Status, every second | every service |
+"""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "afm"
+RAW = "raw"
+TRUTH = "truth"
+RUN_START = "run/start"
+RUN_STOP = "run/stop"
+CONTROL = "control"
+PERIODS = "periods"
+WINDOWS = "windows"
+STATUS = "status"
+
+DEFAULT_INSTRUMENT = "sim0"
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+def check_instrument(instrument: str) -> str:
+    """An instrument name is one key chunk: letters, digits, '_', '.', '-' (no '/', '*')."""
+    if not _NAME.match(instrument):
+        raise ValueError(
+            f"instrument name {instrument!r} must be 1-64 of letters, digits, '_', '.', '-' "
+            "and start with a letter or digit"
+        )
+    return instrument
+
+
+def key(instrument: str, name: str) -> str:
+    """The key of ``name`` (one of this module's names) for ``instrument``."""
+    return f"{PREFIX}/{check_instrument(instrument)}/{name}"
+
+
+def status(instrument: str, service: str) -> str:
+    return key(instrument, f"{STATUS}/{service}")
+
+
+def everything(instrument: str) -> str:
+    """All keys of one instrument (what the recorder records)."""
+    return key(instrument, "**")
+
+
+def name_of(key_expr: str) -> tuple[str, str]:
+    """(instrument, name) of a concrete key; ValueError if it is not one of ours."""
+    parts = str(key_expr).split("/", 2)
+    if len(parts) != 3 or parts[0] != PREFIX:
+        raise ValueError(f"not an {PREFIX}/<instrument>/<name> key: {key_expr!r}")
+    return parts[1], parts[2]

@@ -1,0 +1,437 @@
+"""Every message ModeWatch sends: one pydantic model each, and the one codec.
+
+Low-rate messages (run start/stop, truth, status, control) are JSON: the model's JSON,
+readable by any JSON client. Bulk messages (raw chunks, per-period scalars, period
+windows) are *binary frames*:
+
+    offset 0   4 bytes   magic b"AFMB"
+    offset 4   uint32 LE H, the length of the header
+    offset 8   H bytes   header: the message model as UTF-8 JSON, with an ``arrays``
+                         list of {name, dtype, shape, offset, nbytes}
+    ...        zero padding to a multiple of 8
+    data       the arrays, little-endian, C order, each at ``data + offset`` (8-aligned)
+
+decoded with ``numpy.frombuffer`` (no copies, no per-sample objects). Every model
+carries ``schema_name`` and ``schema_version``, ``instrument``, ``run_id``, a per-key
+sequence number ``seq`` and ``t_ns`` (publish time, integer ns since the Unix epoch).
+Bad input raises :class:`MessageError` with a short ``reason`` that services count.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+MAGIC = b"AFMB"
+_HEAD = struct.Struct("<4sI")
+MAX_HEADER = 64 * 1024
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message; ``reason`` is a short counter name."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+def _f(description: str, **kw: Any) -> Any:
+    return Field(description=description, **kw)
+
+
+class Message(BaseModel):
+    """Fields every message has."""
+
+    # NaN or infinity in a header is malformed input, never a value.
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    SCHEMA: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+
+    schema_name: Annotated[str, _f("Message type, e.g. afm.RawChunk")]
+    schema_version: Annotated[int, _f("Version of that type's schema", ge=1)]
+    instrument: Annotated[str, _f("Instrument name: the <instrument> of afm/<instrument>/...")]
+    run_id: Annotated[str, _f("Run this message belongs to ('' outside a run)")]
+    seq: Annotated[int, _f("Sequence number on this key, from 0 within a run", ge=0)]
+    t_ns: Annotated[int, _f("Publish time, ns since the Unix epoch", ge=0)]
+
+    @classmethod
+    def make(cls, **values: Any):
+        """Build with this type's schema name and version filled in."""
+        return cls(schema_name=cls.SCHEMA, schema_version=cls.VERSION, **values)
+
+
+class ArraySpec(BaseModel):
+    """Where one array lies in a binary frame."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: Annotated[str, _f("Array name")]
+    dtype: Annotated[str, _f("numpy dtype string, little-endian: <i2 <i8 <f4 <f8")]
+    shape: Annotated[list[int], _f("Shape, C order")]
+    offset: Annotated[int, _f("Byte offset from the start of the data block", ge=0)]
+    nbytes: Annotated[int, _f("Length in bytes", ge=0)]
+
+
+class BinaryMessage(Message):
+    """A header that travels with named little-endian arrays (see the module doc)."""
+
+    #: array name -> dtype every frame of this type must carry
+    ARRAYS: ClassVar[dict[str, str]] = {}
+
+    arrays: Annotated[list[ArraySpec], _f("The arrays that follow the header")] = []
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        """The shape each array must have, from the header's own fields."""
+        raise NotImplementedError
+
+
+# --- the simulated FPGA ---------------------------------------------------------------
+
+
+class RawChunk(BinaryMessage):
+    """A block of consecutive ADC samples of the photodetector deflection.
+
+    Array ``samples``: int16 ADC counts, n_samples of them. Deflection in nm =
+    counts * volts_per_lsb * nm_per_volt. The drive phase of sample i is
+    drive_phase_rad + 2 pi drive_frequency_hz i / sample_rate_hz (frequency constant
+    within a chunk; phase continuous across chunks of a run).
+    """
+
+    SCHEMA: ClassVar[str] = "afm.RawChunk"
+    ARRAYS: ClassVar[dict[str, str]] = {"samples": "<i2"}
+
+    first_sample: Annotated[int, _f("Index of the first sample since run start", ge=0)]
+    n_samples: Annotated[int, _f("Number of samples", gt=0)]
+    sample_rate_hz: Annotated[float, _f("ADC sample rate, Hz", gt=0)]
+    adc_bits: Annotated[int, _f("ADC resolution in bits (counts within +-2^(bits-1))", ge=2, le=16)]
+    volts_per_lsb: Annotated[float, _f("Calibration: volts per ADC count", gt=0)]
+    nm_per_volt: Annotated[float, _f("Calibration: deflection nm per volt (InvOLS)", gt=0)]
+    drive_frequency_hz: Annotated[float, _f("Dither drive frequency, Hz", gt=0)]
+    drive_phase_rad: Annotated[
+        float | None, _f("Drive phase at the first sample, rad in [0, 2 pi); null if unknown")
+    ]
+    drive_amplitude_nm: Annotated[float, _f("Dither (base) amplitude, nm", ge=0)]
+    sweep_step: Annotated[int, _f("Index of the sweep step this chunk belongs to (-1: none)")]
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        return {"samples": (self.n_samples,)}
+
+
+class SweepPlan(BaseModel):
+    """A drive-frequency sweep at constant drive amplitude."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    start_hz: Annotated[float, _f("First drive frequency, Hz", gt=0)] = 161.0e3
+    stop_hz: Annotated[float, _f("Last drive frequency, Hz", gt=0)] = 177.6e3
+    step_hz: Annotated[float, _f("Frequency step, Hz", gt=0)] = 166.0
+    dwell_s: Annotated[float, _f("Time at each step, s (rounded up to whole chunks)", gt=0)] = 5e-3
+    direction: Annotated[
+        Literal["forward", "backward", "both"], _f("both: forward, then backward")
+    ] = "both"
+    repeats: Annotated[int, _f("Sweeps to run; 0 = until stopped", ge=0)] = 0
+
+
+class RunStart(Message):
+    """The envelope's opening: what the run is and how it was configured."""
+
+    SCHEMA: ClassVar[str] = "afm.RunStart"
+
+    software_version: Annotated[str, _f("Version of the publishing software")]
+    sample_rate_hz: Annotated[float, _f("ADC sample rate, Hz", gt=0)]
+    chunk_samples: Annotated[int, _f("Samples per raw chunk", gt=0)]
+    config: Annotated[dict[str, Any], _f("The effective configuration, JSON")]
+
+
+class RunStop(Message):
+    """The envelope's close, with how the run ended and its counts."""
+
+    SCHEMA: ClassVar[str] = "afm.RunStop"
+
+    status: Annotated[Literal["completed", "stopped", "error"], _f("How the run ended")]
+    reason: Annotated[str, _f("Why, in words")] = ""
+    chunks: Annotated[int, _f("Raw chunks published in the run", ge=0)]
+    samples: Annotated[int, _f("Samples published in the run", ge=0)]
+
+
+class Truth(Message):
+    """What the simulator knows of one sweep step (simulation only; evaluation reads it)."""
+
+    SCHEMA: ClassVar[str] = "afm.Truth"
+
+    step: Annotated[int, _f("Sweep step index within the run", ge=0)]
+    direction: Annotated[int, _f("+1 forward, -1 backward")]
+    repeat: Annotated[int, _f("Which repetition of the sweep", ge=0)]
+    first_sample: Annotated[int, _f("First sample of this step since run start", ge=0)]
+    n_samples: Annotated[int, _f("Samples at this step", gt=0)]
+    drive_frequency_hz: Annotated[float, _f("Drive frequency, Hz", gt=0)]
+    omega: Annotated[float, _f("Drive frequency / f0", gt=0)]
+    rms_q_nm: Annotated[list[float], _f("RMS of q1, q2, q3 about their means, nm")]
+    ratio_q2: Annotated[float, _f("RMS(q2) / RMS(q1)")]
+    ratio_q3: Annotated[float, _f("RMS(q3) / RMS(q1)")]
+    amplitude_nm: Annotated[float, _f("(max u - min u) / 2, nm")]
+    min_gap_nm: Annotated[float, _f("Smallest tip-sample gap over the orbit, nm")]
+    indentation_nm: Annotated[float, _f("Indentation beyond contact onset, nm", ge=0)]
+    period: Annotated[int, _f("1 period-1, k period-k, 0 not settled")]
+    mode2_active: Annotated[bool, _f("Mode 2 active under the rule")]
+    mode3_active: Annotated[bool, _f("Mode 3 active under the rule")]
+    rule: Annotated[str, _f("The mode-activity rule used")]
+
+
+class Status(Message):
+    """A service's heartbeat, every second."""
+
+    SCHEMA: ClassVar[str] = "afm.Status"
+
+    service: Annotated[str, _f("Service name")]
+    state: Annotated[str, _f("running, idle, computing, stopping, ...")]
+    uptime_s: Annotated[float, _f("Seconds since the service started", ge=0)]
+    counters: Annotated[dict[str, int], _f("Monotonic counts since start (rejections by reason)")]
+    rates: Annotated[dict[str, float], _f("Rates over the last interval, per second")] = {}
+
+
+class ControlRequest(BaseModel):
+    """A sweep command sent to fpga_sim's control queryable (JSON query payload)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    command: Annotated[Literal["start", "stop", "set_sweep", "state"], _f("What to do")]
+    sweep: Annotated[SweepPlan | None, _f("The new sweep, for set_sweep")] = None
+
+
+class ControlReply(BaseModel):
+    """fpga_sim's answer: the state after the command, or why it was refused."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    ok: Annotated[bool, _f("Whether the command was carried out")]
+    state: Annotated[str, _f("running or idle")]
+    run_id: Annotated[str, _f("Current or last run")]
+    sweep: Annotated[SweepPlan, _f("The sweep in force")]
+    error: Annotated[str | None, _f("Why the command was refused")] = None
+
+
+# --- the featurizer -------------------------------------------------------------------
+
+
+class PeriodScalars(BinaryMessage):
+    """Scalars of every oscillation period completed in one raw chunk.
+
+    Arrays (P = n_periods): period_index int64, start_sample float64 (fractional
+    sample index of the period's drive phase 0), drive_frequency_hz float64,
+    amplitude_nm, min_deflection_nm, mean_deflection_nm float32, and harmonics_nm
+    float32 [P, len(harmonic_orders)]: the amplitude of u at those multiples of the
+    drive frequency (of u-dot: multiply by 2 pi f n).
+    """
+
+    SCHEMA: ClassVar[str] = "afm.PeriodScalars"
+    ARRAYS: ClassVar[dict[str, str]] = {
+        "period_index": "<i8",
+        "start_sample": "<f8",
+        "drive_frequency_hz": "<f8",
+        "amplitude_nm": "<f4",
+        "min_deflection_nm": "<f4",
+        "mean_deflection_nm": "<f4",
+        "harmonics_nm": "<f4",
+    }
+
+    source_seq: Annotated[int, _f("seq of the raw chunk these periods completed in", ge=0)]
+    n_periods: Annotated[int, _f("Periods in this message", ge=0)]
+    sample_rate_hz: Annotated[float, _f("Sample rate of the source, Hz", gt=0)]
+    harmonic_orders: Annotated[list[int], _f("Orders of harmonics_nm's columns")]
+    cut: Annotated[Literal["drive_phase", "zero_crossing"], _f("How periods were cut")]
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        p = self.n_periods
+        out: dict[str, tuple[int, ...]] = {n: (p,) for n in self.ARRAYS}
+        out["harmonics_nm"] = (p, len(self.harmonic_orders))
+        return out
+
+
+class PeriodWindows(BinaryMessage):
+    """Resampled windows of every ``thin``-th period: what the model reads.
+
+    Arrays (W = n_windows): period_index int64, start_sample float64,
+    drive_frequency_hz float64, windows float32 [W, 2, points_per_period]: channel 0
+    deflection u in nm, channel 1 its time derivative in nm/s, at drive phases
+    2 pi j / points_per_period.
+    """
+
+    SCHEMA: ClassVar[str] = "afm.PeriodWindows"
+    ARRAYS: ClassVar[dict[str, str]] = {
+        "period_index": "<i8",
+        "start_sample": "<f8",
+        "drive_frequency_hz": "<f8",
+        "windows": "<f4",
+    }
+
+    source_seq: Annotated[int, _f("seq of the raw chunk these periods completed in", ge=0)]
+    n_windows: Annotated[int, _f("Windows in this message", ge=0)]
+    points_per_period: Annotated[int, _f("Points per window", gt=0)]
+    thin: Annotated[int, _f("One window every `thin` periods (period_index % thin == 0)", ge=1)]
+    channels: Annotated[list[str], _f("Channel names and units")] = ["u_nm", "udot_nm_per_s"]
+    derivative: Annotated[str, _f("How u-dot was computed")]
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        w = self.n_windows
+        return {
+            "period_index": (w,),
+            "start_sample": (w,),
+            "drive_frequency_hz": (w,),
+            "windows": (w, len(self.channels), self.points_per_period),
+        }
+
+
+JSON_TYPES: tuple[type[Message], ...] = (RunStart, RunStop, Truth, Status)
+BINARY_TYPES: tuple[type[BinaryMessage], ...] = (RawChunk, PeriodScalars, PeriodWindows)
+BY_SCHEMA: dict[str, type[Message]] = {t.SCHEMA: t for t in (*JSON_TYPES, *BINARY_TYPES)}
+
+
+# --- the codec ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """A decoded message: the model and, for binary frames, its arrays (read-only views)."""
+
+    msg: Message
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def encode(msg: Message, arrays: dict[str, np.ndarray] | None = None) -> bytes | bytearray:
+    """The wire form of ``msg``: JSON, or a binary frame when it is a BinaryMessage."""
+    if not isinstance(msg, BinaryMessage):
+        if arrays:
+            raise TypeError(f"{type(msg).__name__} is a JSON message and takes no arrays")
+        return msg.model_dump_json().encode()
+    arrays = arrays or {}
+    if set(arrays) != set(msg.ARRAYS):
+        raise ValueError(f"{msg.SCHEMA} needs arrays {sorted(msg.ARRAYS)}, got {sorted(arrays)}")
+    specs, blobs, offset = [], [], 0
+    for name, dtype in msg.ARRAYS.items():
+        a = np.ascontiguousarray(arrays[name], dtype=np.dtype(dtype))
+        specs.append(
+            ArraySpec(name=name, dtype=dtype, shape=list(a.shape), offset=offset, nbytes=a.nbytes)
+        )
+        blobs.append(a)
+        offset += -(-a.nbytes // 8) * 8
+    header = msg.model_copy(update={"arrays": specs}).model_dump_json().encode()
+    data_start = -(-(_HEAD.size + len(header)) // 8) * 8
+    out = bytearray(data_start + offset)
+    _HEAD.pack_into(out, 0, MAGIC, len(header))
+    out[_HEAD.size : _HEAD.size + len(header)] = header
+    for spec, a in zip(specs, blobs, strict=True):
+        start = data_start + spec.offset
+        np.frombuffer(out, dtype=np.uint8, count=spec.nbytes, offset=start)[:] = a.view(
+            np.uint8
+        ).reshape(-1)
+    return out
+
+
+def _parse(cls: type[Message], raw: bytes | str) -> Message:
+    try:
+        return cls.model_validate_json(raw)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise MessageError("bad_header", f"{where}: {first['msg']}") from None
+
+
+def _schema_of(raw: bytes) -> tuple[type[Message], dict]:
+    try:
+        obj = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise MessageError("bad_json", str(exc)) from None
+    if not isinstance(obj, dict):
+        raise MessageError("bad_json", "not a JSON object")
+    name = obj.get("schema_name")
+    cls = BY_SCHEMA.get(name) if isinstance(name, str) else None
+    if cls is None:
+        raise MessageError("unknown_schema", repr(name))
+    if obj.get("schema_version") != cls.VERSION:
+        raise MessageError(
+            "unknown_version", f"{name} v{obj.get('schema_version')} (this reads v{cls.VERSION})"
+        )
+    return cls, obj
+
+
+def decode(payload: bytes | bytearray, expect: type[Message] | None = None) -> Decoded:
+    """Parse a payload (either form). With ``expect``, any other type is a MessageError."""
+    if payload[:4] != MAGIC:
+        if payload[:1] != b"{":
+            raise MessageError("bad_magic", "neither a binary frame nor JSON")
+        cls, _ = _schema_of(payload)
+        if issubclass(cls, BinaryMessage):
+            raise MessageError("bad_magic", f"{cls.SCHEMA} must be a binary frame")
+        msg = _parse(cls, payload)
+        return _checked(Decoded(msg), expect)
+    if len(payload) < _HEAD.size:
+        raise MessageError("truncated", f"{len(payload)} bytes")
+    _, hlen = _HEAD.unpack_from(payload, 0)
+    if hlen > MAX_HEADER or _HEAD.size + hlen > len(payload):
+        raise MessageError("truncated", f"header of {hlen} bytes in a {len(payload)}-byte frame")
+    raw = payload[_HEAD.size : _HEAD.size + hlen]
+    cls, _ = _schema_of(raw)
+    if not issubclass(cls, BinaryMessage):
+        raise MessageError("bad_header", f"{cls.SCHEMA} is not a binary message")
+    msg = _parse(cls, raw)
+    data_start = -(-(_HEAD.size + hlen) // 8) * 8
+    want = msg.shapes()
+    specs = {s.name: s for s in msg.arrays}
+    if set(specs) != set(msg.ARRAYS):
+        raise MessageError("bad_arrays", f"arrays {sorted(specs)}, expected {sorted(msg.ARRAYS)}")
+    arrays: dict[str, np.ndarray] = {}
+    for name, dtype in msg.ARRAYS.items():
+        s = specs[name]
+        if s.dtype != dtype:
+            raise MessageError("bad_arrays", f"{name} is {s.dtype}, expected {dtype}")
+        if tuple(s.shape) != want[name]:
+            raise MessageError(
+                "wrong_length", f"{name} has shape {s.shape}, header says {want[name]}"
+            )
+        itemsize = np.dtype(dtype).itemsize
+        if s.nbytes != int(np.prod(s.shape, dtype=np.int64)) * itemsize:
+            raise MessageError("bad_arrays", f"{name}: {s.nbytes} bytes for shape {s.shape}")
+        start = data_start + s.offset
+        if start + s.nbytes > len(payload):
+            raise MessageError("truncated", f"{name} runs past the end of the frame")
+        arrays[name] = np.frombuffer(
+            payload, dtype=dtype, count=s.nbytes // itemsize, offset=start
+        ).reshape(s.shape)
+    return _checked(Decoded(msg, arrays), expect)
+
+
+def _checked(d: Decoded, expect: type[Message] | None) -> Decoded:
+    if expect is not None and not isinstance(d.msg, expect):
+        raise MessageError("unexpected_type", f"{d.msg.SCHEMA} where {expect.SCHEMA} belongs")
+    return d
+
+
+def json_schemas() -> dict[str, dict]:
+    """The JSON Schema of every message (and the control request/reply), by name."""
+    out = {cls.SCHEMA: cls.model_json_schema() for cls in BY_SCHEMA.values()}
+    out["afm.ControlRequest"] = ControlRequest.model_json_schema()
+    out["afm.ControlReply"] = ControlReply.model_json_schema()
+    return out
+
+
+SCHEMA_DIR = Path(__file__).with_name("schemas")
+
+
+def write_schemas(directory: str | Path = SCHEMA_DIR) -> list[Path]:
+    """Write every JSON Schema to ``directory``/<name>.json (what ``afm schemas`` does)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    out = []
+    for name, schema in sorted(json_schemas().items()):
+        path = directory / f"{name}.json"
+        path.write_text(json.dumps(schema, indent=2, sort_keys=True) + "\n")
+        out.append(path)
+    return out

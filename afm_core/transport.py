@@ -1,0 +1,232 @@
+"""The Zenoh session: the only module that imports zenoh.
+
+Defaults: peer mode, multicast scouting off, explicit endpoints on loopback. The
+instrument side (fpga_sim) listens on ``DEFAULT_ENDPOINT``; every other service connects
+to it (and listens on an ephemeral loopback port of its own, so the peers gossip each
+other's addresses and mesh directly). ``mode="client"`` connects to a router instead.
+
+Everything a recorder takes and nothing may lose goes RELIABLE with congestion control
+BLOCK: under load a publisher waits rather than drops (the default DROP loses
+messages). Payloads above 3 KiB use Zenoh's shared memory, which 1.10 enables by default
+between processes on one host (measured 2-4x faster than TCP here); ``shm_pool_mib``
+sizes its pool.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Literal
+
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT = 7447
+DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+EPHEMERAL_ENDPOINT = "tcp/127.0.0.1:0"
+
+
+class TransportConfig(BaseModel):
+    """How a service joins the Zenoh network (the shared -m/-e/-l/-c flags)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mode: Annotated[Literal["peer", "client", "router"], Field(description="Zenoh mode")] = "peer"
+    connect: Annotated[list[str], Field(description="Endpoints to connect to")] = []
+    listen: Annotated[list[str], Field(description="Endpoints to listen on")] = []
+    config_file: Annotated[
+        str | None, Field(description="A Zenoh JSON5 config file applied first")
+    ] = None
+    multicast_scouting: Annotated[bool, Field(description="Multicast scouting")] = False
+    shm_pool_mib: Annotated[
+        int | None, Field(description="Shared-memory pool size, MiB (None: Zenoh's default)", ge=1)
+    ] = 64
+
+
+def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
+    conf = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    if cfg.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    if cfg.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    if cfg.shm_pool_mib is not None:
+        conf.insert_json5("transport/shared_memory/enabled", "true")
+        conf.insert_json5(
+            "transport/shared_memory/transport_optimization/pool_size",
+            json.dumps(cfg.shm_pool_mib * 1024 * 1024),
+        )
+    return conf
+
+
+class Publisher:
+    """A declared publisher: ``put(bytes)``. Reliable publishers block under congestion."""
+
+    def __init__(self, pub: zenoh.Publisher, key: str) -> None:
+        self._pub, self.key = pub, key
+
+    def put(self, payload: bytes | bytearray | str) -> None:
+        self._pub.put(payload)
+
+    @property
+    def matched(self) -> bool:
+        """Whether a subscriber currently matches this key."""
+        return bool(self._pub.matching_status.matching)
+
+    def wait_matched(self, timeout: float) -> bool:
+        """Wait until a subscriber matches (True) or ``timeout`` passes (False)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.matched:
+                return True
+            time.sleep(0.01)
+        return self.matched
+
+
+class Inbox:
+    """Payloads of a subscription, queued for one consumer thread (bounded).
+
+    When the queue is full the Zenoh receive thread waits, so back-pressure reaches a
+    BLOCK publisher instead of anything being dropped here.
+    """
+
+    def __init__(self, maxsize: int) -> None:
+        self._q: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize)
+        self._closed = threading.Event()
+        self.received = 0
+
+    def _push(self, sample: zenoh.Sample) -> None:
+        item = (str(sample.key_expr), sample.payload.to_bytes())
+        while not self._closed.is_set():
+            try:
+                self._q.put(item, timeout=0.1)
+                self.received += 1
+                return
+            except queue.Full:
+                continue
+
+    def get(self, timeout: float) -> tuple[str, bytes] | None:
+        """The next (key, payload), or None after ``timeout`` seconds."""
+        try:
+            return self._q.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        self._closed.set()
+
+    def qsize(self) -> int:
+        return self._q.qsize()
+
+
+class Session:
+    """One Zenoh session and what it declared; ``close()`` (or ``with``) releases it."""
+
+    def __init__(self, cfg: TransportConfig) -> None:
+        self.config = cfg
+        self._z = zenoh.open(zenoh_config(cfg))
+        self._inboxes: list[Inbox] = []
+        self._declared: list = []
+
+    def __enter__(self) -> Session:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def zid(self) -> str:
+        return str(self._z.zid())
+
+    def peers(self) -> list[str]:
+        info = self._z.info
+        return [str(z) for z in (*info.peers_zid(), *info.routers_zid())]
+
+    def publisher(self, key: str, reliable: bool = True) -> Publisher:
+        """RELIABLE + BLOCK by default; ``reliable=False`` is best effort with DROP."""
+        if reliable:
+            pub = self._z.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+        else:
+            pub = self._z.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.DROP,
+                reliability=zenoh.Reliability.BEST_EFFORT,
+            )
+        self._declared.append(pub)
+        return Publisher(pub, key)
+
+    def subscribe(self, key: str, callback: Callable[[str, bytes], None]) -> None:
+        """Call ``callback(key, payload)`` on Zenoh's thread for every sample."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                callback(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:  # a callback must never take the session's thread down
+                log.exception("subscriber callback on %s failed", key)
+
+        self._declared.append(self._z.declare_subscriber(key, on_sample))
+
+    def inbox(self, key: str, maxsize: int = 32) -> Inbox:
+        """Subscribe ``key`` into a bounded queue read by the caller's thread."""
+        box = Inbox(maxsize)
+        self._inboxes.append(box)
+        self._declared.append(self._z.declare_subscriber(key, box._push))
+        return box
+
+    def queryable(self, key: str, handler: Callable[[bytes], bytes]) -> None:
+        """Answer queries on ``key`` with ``handler(query payload)``; an exception
+        becomes an error reply carrying its message."""
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                query.reply(key, handler(payload))
+            except Exception as exc:
+                query.reply_err(f"{type(exc).__name__}: {exc}")
+
+        self._declared.append(self._z.declare_queryable(key, on_query))
+
+    def query(self, key: str, payload: bytes, timeout: float = 10.0) -> list[bytes]:
+        """Ask ``key``; the payloads of the ok replies. Error replies raise QueryError."""
+        out = []
+        for reply in self._z.get(key, payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                out.append(reply.ok.payload.to_bytes())
+            else:
+                raise QueryError(reply.err.payload.to_bytes().decode(errors="replace"))
+        return out
+
+    def close(self) -> None:
+        for box in self._inboxes:
+            box.close()
+        for obj in reversed(self._declared):
+            try:
+                obj.undeclare()
+            except Exception:  # already gone with a broken session; closing anyway
+                log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()
+        self._z.close()
+
+
+class QueryError(RuntimeError):
+    """A queryable answered with an error."""
+
+
+def read_config_file(path: str | Path) -> None:
+    """Fail early, with the file named, when a Zenoh config file cannot be parsed."""
+    try:
+        zenoh.Config.from_file(str(path))
+    except Exception as exc:
+        raise ValueError(f"zenoh config {path}: {exc}") from None

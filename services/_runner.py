@@ -1,0 +1,184 @@
+"""What every service shares: the connection flags, signals, logging and the status beat."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.transport import DEFAULT_ENDPOINT, EPHEMERAL_ENDPOINT, Session, TransportConfig
+
+log = logging.getLogger("afm")
+
+
+def add_transport_args(p: argparse.ArgumentParser, hub: bool = False) -> None:
+    """The shared flags. ``hub``: this service listens on the default endpoint (the
+    instrument side); the others connect to it."""
+    g = p.add_argument_group("zenoh")
+    g.add_argument(
+        "-m",
+        "--mode",
+        choices=["peer", "client"],
+        default="peer",
+        help="peer (default: an embedded peer network, no router) or client "
+        "(connect to a Zenoh router given with -e)",
+    )
+    g.add_argument(
+        "-e",
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to, repeatable (default: {'none' if hub else DEFAULT_ENDPOINT})",
+    )
+    g.add_argument(
+        "-l",
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to listen on, repeatable "
+        f"(default: {DEFAULT_ENDPOINT if hub else EPHEMERAL_ENDPOINT} in peer mode)",
+    )
+    g.add_argument(
+        "-c",
+        "--config",
+        dest="zenoh_config",
+        metavar="FILE.json5",
+        help="Zenoh configuration file, applied before these flags",
+    )
+    g.add_argument(
+        "--no-multicast-scouting",
+        dest="multicast",
+        action="store_false",
+        default=False,
+        help="multicast scouting off (the default)",
+    )
+    g.add_argument(
+        "--multicast-scouting",
+        dest="multicast",
+        action="store_true",
+        help="multicast scouting on (LANs that allow it)",
+    )
+    g.add_argument(
+        "-i",
+        "--instrument",
+        default=keys.DEFAULT_INSTRUMENT,
+        help="instrument name: keys are afm/<instrument>/... (default: %(default)s)",
+    )
+    g.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
+def transport_config(args: argparse.Namespace, hub: bool = False) -> TransportConfig:
+    keys.check_instrument(args.instrument)
+    connect = args.connect
+    listen = args.listen
+    if args.mode == "peer":
+        if connect is None:
+            connect = [] if hub else [DEFAULT_ENDPOINT]
+        if listen is None:
+            listen = [DEFAULT_ENDPOINT] if hub else [EPHEMERAL_ENDPOINT]
+    else:
+        if not connect:
+            raise ValueError("client mode needs the router's endpoint: -e tcp/HOST:PORT")
+        listen = listen or []
+    return TransportConfig(
+        mode=args.mode,
+        connect=connect,
+        listen=listen,
+        config_file=args.zenoh_config,
+        multicast_scouting=args.multicast,
+    )
+
+
+def setup_logging(level: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, level), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+
+
+class Stopper:
+    """SIGINT and SIGTERM set ``stopped``; the service loop ends and exits 0."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum, frame) -> None:
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        self.event.set()
+
+    @property
+    def stopped(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, seconds: float) -> bool:
+        return self.event.wait(seconds)
+
+
+class StatusBeat:
+    """Publishes the service's Status once a second from its own thread."""
+
+    def __init__(
+        self,
+        session: Session,
+        instrument: str,
+        service: str,
+        counters: Callable[[], Counter[str] | dict[str, int]],
+        state: Callable[[], str],
+        run_id: Callable[[], str] = lambda: "",
+        interval: float = 1.0,
+    ) -> None:
+        self._pub = session.publisher(keys.status(instrument, service))
+        self._instrument, self._service = instrument, service
+        self._counters, self._state, self._run_id = counters, state, run_id
+        self._interval = interval
+        self._t0 = time.monotonic()
+        self._seq = 0
+        self._last: dict[str, int] = {}
+        self._last_t = self._t0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name=f"{service}-status", daemon=True)
+
+    def start(self) -> StatusBeat:
+        self._thread.start()
+        return self
+
+    def beat(self) -> m.Status:
+        now = time.monotonic()
+        counts = dict(self._counters())
+        dt = max(now - self._last_t, 1e-9)
+        rates = {k: (v - self._last.get(k, 0)) / dt for k, v in counts.items()}
+        self._last, self._last_t = counts, now
+        msg = m.Status.make(
+            instrument=self._instrument,
+            run_id=self._run_id(),
+            seq=self._seq,
+            t_ns=time.time_ns(),
+            service=self._service,
+            state=self._state(),
+            uptime_s=now - self._t0,
+            counters=counts,
+            rates=rates,
+        )
+        self._seq += 1
+        self._pub.put(m.encode(msg))
+        return msg
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self._interval):
+            try:
+                self.beat()
+            except Exception:  # a failed heartbeat must not end the service
+                log.exception("status publish failed")
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)

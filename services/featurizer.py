@@ -1,0 +1,117 @@
+"""featurizer: raw chunks in; per-period scalars and thinned period windows out.
+
+python -m services.featurizer --help     (or: afm featurizer --help)
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.features.node import FeaturizerConfig, FeaturizerNode
+from afm_core.transport import Session, TransportConfig
+from services._runner import (
+    StatusBeat,
+    Stopper,
+    add_transport_args,
+    setup_logging,
+    transport_config,
+)
+
+log = logging.getLogger("afm.featurizer")
+SERVICE = "featurizer"
+
+
+class RejectLog:
+    """Logs the first few rejections of each reason, then every 1000th (all are counted)."""
+
+    def __init__(self, first: int = 5, every: int = 1000) -> None:
+        self.first, self.every = first, every
+        self.seen: dict[str, int] = {}
+
+    def __call__(self, reason: str, detail: str) -> None:
+        n = self.seen.get(reason, 0) + 1
+        self.seen[reason] = n
+        if n <= self.first or n % self.every == 0:
+            log.warning("rejected chunk (%s, #%d): %s", reason, n, detail)
+
+
+def serve(
+    node: FeaturizerNode, session: Session, instrument: str, stopper: Stopper, inbox_size: int = 16
+) -> int:
+    pubs = {
+        name: session.publisher(keys.key(instrument, name)) for name in (keys.PERIODS, keys.WINDOWS)
+    }
+    inbox = session.inbox(keys.key(instrument, keys.RAW), maxsize=inbox_size)
+    while not stopper.stopped:
+        item = inbox.get(timeout=0.2)
+        if item is None:
+            continue
+        for name, msg, arrays in node.process_payload(item[1], time.time_ns()):
+            pubs[name].put(m.encode(msg, arrays))
+    return 0
+
+
+def main(config: FeaturizerConfig, instrument: str, transport: TransportConfig) -> int:
+    stopper = Stopper()
+    node = FeaturizerNode(config, on_reject=RejectLog())
+    with Session(transport) as session:
+        beat = StatusBeat(
+            session,
+            instrument,
+            SERVICE,
+            lambda: node.counters,
+            lambda: "running",
+            lambda: node._run or "",
+        ).start()
+        try:
+            return serve(node, session, instrument, stopper)
+        finally:
+            beat.stop()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = FeaturizerConfig()
+    p = argparse.ArgumentParser(
+        prog="afm featurizer",
+        description="Ring-buffer featurizer: cuts the raw stream into oscillation periods at "
+        "drive phase 0 (hysteresis zero crossings when chunks carry no phase), publishes "
+        "every period's scalars and every k-th period's u and u-dot window.",
+    )
+    p.add_argument(
+        "--points",
+        type=int,
+        default=d.points_per_period,
+        help="points per window (default: %(default)s)",
+    )
+    p.add_argument(
+        "--thin",
+        type=int,
+        default=d.thin,
+        help="one window every THIN periods (default: %(default)s, ~1660 windows/s)",
+    )
+    p.add_argument(
+        "--bins", type=int, default=d.n_bins, help="phase bins for scalars (default: %(default)s)"
+    )
+    add_transport_args(p)
+    return p
+
+
+def cli(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        config = FeaturizerConfig(points_per_period=args.points, thin=args.thin, n_bins=args.bins)
+        transport = transport_config(args)
+    except ValueError as exc:
+        print(f"featurizer: error: {exc}", file=sys.stderr)
+        return 2
+    return main(config, args.instrument, transport)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

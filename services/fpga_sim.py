@@ -1,0 +1,377 @@
+"""fpga_sim: the simulated FPGA. Publishes raw chunks, truth, run start/stop and status;
+answers sweep commands on the control key.
+
+    python -m services.fpga_sim --help     (or: afm fpga-sim --help)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import sys
+import time
+import uuid
+from collections import Counter
+from collections.abc import Callable
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.config import ConfigError
+from afm_core.sim.fpga import AdcConfig, FpgaEmulator, SweepTable, build_table
+from afm_core.sim.params import SimParams, preset
+from afm_core.transport import Session, TransportConfig
+from services._runner import (
+    StatusBeat,
+    Stopper,
+    add_transport_args,
+    setup_logging,
+    transport_config,
+)
+
+log = logging.getLogger("afm.fpga_sim")
+SERVICE = "fpga_sim"
+
+
+class FpgaSimSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    instrument: str = keys.DEFAULT_INSTRUMENT
+    sim: SimParams = Field(default_factory=lambda: preset("dataset1"))
+    sweep: m.SweepPlan = m.SweepPlan()
+    adc: AdcConfig = AdcConfig()
+    pace: Annotated[Literal["realtime", "max"], Field(description="Chunk pacing")] = "realtime"
+    exit_when_done: Annotated[bool, Field(description="Exit after the sweep's repeats")] = False
+    autostart: Annotated[bool, Field(description="Start a run at once")] = True
+    drop_chunks: Annotated[
+        list[int], Field(description="Fault injection: raw chunk seqs not to publish")
+    ] = []
+
+
+class Pacer:
+    """Real-time pacing: waits until a sample's time has come (``max`` never waits)."""
+
+    def __init__(
+        self,
+        mode: str,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.mode, self._clock, self._sleep = mode, clock, sleep
+        self._t0 = clock()
+
+    def restart(self) -> None:
+        self._t0 = self._clock()
+
+    def wait_until(self, seconds_since_start: float) -> None:
+        if self.mode == "max":
+            return
+        delay = self._t0 + seconds_since_start - self._clock()
+        if delay > 0:
+            self._sleep(delay)
+
+
+def compute_table(settings: FpgaSimSettings, quiet: bool = False) -> SweepTable:
+    steps = len(_omegas(settings))
+    total = steps * (2 if settings.sweep.direction == "both" else 1)
+    bar = None
+    if not quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc="steady orbits", unit="step", file=sys.stderr)
+    try:
+        return build_table(
+            settings.sim,
+            settings.sweep,
+            settings.adc.orbit_points,
+            progress=bar.update if bar else None,
+        )
+    finally:
+        if bar:
+            bar.close()
+
+
+def _omegas(settings: FpgaSimSettings):
+    from afm_core.sim.sweep import sweep_omegas
+
+    f0 = settings.sim.f0_hz
+    s = settings.sweep
+    return sweep_omegas(s.start_hz / f0, s.stop_hz / f0, s.step_hz / f0)
+
+
+class FpgaSim:
+    """The service: a session, the emulator, and the loop that paces it."""
+
+    def __init__(
+        self,
+        settings: FpgaSimSettings,
+        session: Session,
+        pacer: Pacer,
+        table: SweepTable,
+        quiet: bool = True,
+    ) -> None:
+        self.settings, self.session, self.pacer = settings, session, pacer
+        self.table, self.quiet = table, quiet
+        inst = settings.instrument
+        self.counters: Counter[str] = Counter()
+        self.pubs = {
+            name: session.publisher(keys.key(inst, name))
+            for name in (keys.RAW, keys.TRUTH, keys.RUN_START, keys.RUN_STOP)
+        }
+        self.emu: FpgaEmulator | None = None
+        self.run_id = ""
+        self.state = "idle"
+        self._commands: queue.Queue[tuple[m.ControlRequest, queue.Queue]] = queue.Queue()
+        session.queryable(keys.key(inst, keys.CONTROL), self._on_query)
+
+    # --- control -------------------------------------------------------------------
+    def _on_query(self, payload: bytes) -> bytes:
+        """Zenoh's thread: hand the command to the loop and wait for its answer."""
+        try:
+            req = m.ControlRequest.model_validate_json(payload)
+        except Exception as exc:
+            self.counters["control_rejected"] += 1
+            return self._reply(False, f"bad request: {exc}").model_dump_json().encode()
+        answer: queue.Queue = queue.Queue(1)
+        self._commands.put((req, answer))
+        try:
+            return answer.get(timeout=60).model_dump_json().encode()
+        except queue.Empty:
+            return (
+                self._reply(False, "the service did not answer in 60 s").model_dump_json().encode()
+            )
+
+    def _reply(self, ok: bool, error: str | None = None) -> m.ControlReply:
+        return m.ControlReply(
+            ok=ok, state=self.state, run_id=self.run_id, sweep=self.settings.sweep, error=error
+        )
+
+    def _handle(self, req: m.ControlRequest) -> m.ControlReply:
+        self.counters[f"control_{req.command}"] += 1
+        if req.command == "state":
+            return self._reply(True)
+        if req.command == "start":
+            if self.state == "running":
+                return self._reply(False, "already running; stop first")
+            self.start_run()
+            return self._reply(True)
+        if req.command == "stop":
+            if self.state != "running":
+                return self._reply(False, "not running")
+            self.stop_run("stopped", "control: stop")
+            return self._reply(True)
+        # set_sweep
+        if req.sweep is None:
+            return self._reply(False, "set_sweep needs a sweep")
+        if self.state == "running":
+            return self._reply(False, "stop the run before changing the sweep")
+        settings = self.settings.model_copy(update={"sweep": req.sweep})
+        try:
+            table = compute_table(settings, quiet=True)
+        except ValueError as exc:
+            return self._reply(False, f"sweep refused: {exc}")
+        self.settings, self.table = settings, table
+        return self._reply(True)
+
+    # --- runs ----------------------------------------------------------------------
+    def start_run(self) -> None:
+        s = self.settings
+        self.run_id = time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
+        self.emu = FpgaEmulator(self.table, s.adc, s.sweep, s.instrument, self.run_id)
+        from afm_core.cli import software_version
+
+        start = m.RunStart.make(
+            instrument=s.instrument,
+            run_id=self.run_id,
+            seq=0,
+            t_ns=time.time_ns(),
+            software_version=software_version(),
+            sample_rate_hz=s.adc.sample_rate_hz,
+            chunk_samples=s.adc.chunk_samples,
+            config=json.loads(s.model_dump_json()),
+        )
+        self.pubs[keys.RUN_START].put(m.encode(start))
+        self.state = "running"
+        self.pacer.restart()
+        self.counters["runs"] += 1
+        log.info(
+            "run %s started: %d steps, %d chunks a step",
+            self.run_id,
+            self.table.result.n_steps,
+            self.emu.chunks_per_step,
+        )
+
+    def stop_run(self, status: str, reason: str) -> None:
+        if self.emu is None:
+            return
+        stop = m.RunStop.make(
+            instrument=self.settings.instrument,
+            run_id=self.run_id,
+            seq=0,
+            t_ns=time.time_ns(),
+            status=status,
+            reason=reason,
+            chunks=self.emu.chunk,
+            samples=self.emu.sample,
+        )
+        self.pubs[keys.RUN_STOP].put(m.encode(stop))
+        self.state = "idle"
+        log.info("run %s %s (%s): %d chunks", self.run_id, status, reason, self.emu.chunk)
+
+    def tick(self) -> None:
+        """One chunk of the running emulator (and its truth), paced."""
+        emu = self.emu
+        assert emu is not None
+        fs = self.settings.adc.sample_rate_hz
+        self.pacer.wait_until(emu.sample / fs)
+        for name, msg, arrays in emu.step(time.time_ns()):
+            if name == keys.RAW and msg.seq in self.settings.drop_chunks:
+                self.counters["raw_dropped_on_purpose"] += 1
+                continue
+            self.pubs[name].put(m.encode(msg, arrays))
+            self.counters[f"{name}_published"] += 1
+        self.counters["samples_published"] = emu.sample
+        if emu.done:
+            self.stop_run("completed", f"{self.settings.sweep.repeats} sweep(s) done")
+
+    def serve(self, stopper: Stopper) -> int:
+        if self.settings.autostart:
+            self.start_run()
+        while not stopper.stopped:
+            try:
+                req, answer = self._commands.get_nowait()
+                answer.put(self._handle(req))
+            except queue.Empty:
+                pass
+            if self.state == "running":
+                self.tick()
+            elif self.settings.exit_when_done and self.emu is not None and self.emu.done:
+                break
+            else:
+                stopper.wait(0.05)
+        if self.state == "running":
+            self.stop_run("stopped", "service stopped")
+        return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from afm_core.cli import add_sim_params
+
+    p = argparse.ArgumentParser(
+        prog="afm fpga-sim",
+        description="The simulated FPGA: 250 MS/s int16 deflection chunks of the three-mode "
+        "cantilever while the drive frequency sweeps forward and backward.",
+    )
+    add_sim_params(p, config_flag="--sim-config")
+    s = p.add_argument_group("sweep (Hz)")
+    d = m.SweepPlan()
+    s.add_argument("--start-hz", type=float, default=d.start_hz, help="default: %(default)s")
+    s.add_argument("--stop-hz", type=float, default=d.stop_hz, help="default: %(default)s")
+    s.add_argument("--step-hz", type=float, default=d.step_hz, help="default: %(default)s")
+    s.add_argument(
+        "--dwell", type=float, default=d.dwell_s, help="seconds a step (default: %(default)s)"
+    )
+    s.add_argument("--direction", choices=["forward", "backward", "both"], default=d.direction)
+    s.add_argument(
+        "--repeats", type=int, default=d.repeats, help="sweeps to run, 0 = forever (default)"
+    )
+    a = p.add_argument_group("acquisition")
+    da = AdcConfig()
+    a.add_argument(
+        "--sample-rate", type=float, default=da.sample_rate_hz, help="Hz (default: %(default)s)"
+    )
+    a.add_argument(
+        "--chunk", type=int, default=da.chunk_samples, help="samples a chunk (default: %(default)s)"
+    )
+    a.add_argument(
+        "--snr-db",
+        type=float,
+        default=da.snr_db,
+        help="photodetector noise, dB under a one-gap sine (default: %(default)s; inf: none)",
+    )
+    a.add_argument("--seed", type=int, default=da.seed)
+    a.add_argument(
+        "--pace",
+        choices=["realtime", "max"],
+        default="realtime",
+        help="realtime (default) or as fast as the network takes it",
+    )
+    a.add_argument("--exit-when-done", action="store_true", help="exit after the repeats")
+    a.add_argument("--idle", action="store_true", help="wait for a start command")
+    a.add_argument(
+        "--drop-chunk",
+        type=int,
+        action="append",
+        default=[],
+        metavar="SEQ",
+        help="fault injection: do not publish raw chunk SEQ (repeatable)",
+    )
+    a.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    add_transport_args(p, hub=True)
+    return p
+
+
+def settings_from_args(args: argparse.Namespace) -> FpgaSimSettings:
+    from afm_core.cli import sim_params
+
+    snr = None if args.snr_db is None or args.snr_db == float("inf") else args.snr_db
+    return FpgaSimSettings(
+        instrument=args.instrument,
+        sim=sim_params(args),
+        sweep=m.SweepPlan(
+            start_hz=args.start_hz,
+            stop_hz=args.stop_hz,
+            step_hz=args.step_hz,
+            dwell_s=args.dwell,
+            direction=args.direction,
+            repeats=args.repeats,
+        ),
+        adc=AdcConfig(
+            sample_rate_hz=args.sample_rate, chunk_samples=args.chunk, snr_db=snr, seed=args.seed
+        ),
+        pace=args.pace,
+        exit_when_done=args.exit_when_done,
+        autostart=not args.idle,
+        drop_chunks=args.drop_chunk,
+    )
+
+
+def main(settings: FpgaSimSettings, transport: TransportConfig, quiet: bool = False) -> int:
+    stopper = Stopper()
+    table = compute_table(settings, quiet)
+    if stopper.stopped:
+        return 0
+    with Session(transport) as session:
+        svc = FpgaSim(settings, session, Pacer(settings.pace), table)
+        beat = StatusBeat(
+            session,
+            settings.instrument,
+            SERVICE,
+            lambda: svc.counters,
+            lambda: svc.state,
+            lambda: svc.run_id,
+        ).start()
+        try:
+            return svc.serve(stopper)
+        finally:
+            beat.stop()
+
+
+def cli(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        settings = settings_from_args(args)
+        transport = transport_config(args, hub=True)
+    except (ConfigError, ValueError) as exc:
+        print(f"fpga_sim: error: {exc}", file=sys.stderr)
+        return 2
+    return main(settings, transport, args.quiet)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

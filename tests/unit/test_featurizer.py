@@ -1,0 +1,248 @@
+"""The featurizer node: every period accounted for, correct windows, gaps and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.features.kernels import Derivative
+from afm_core.features.node import FeaturizerConfig, FeaturizerNode
+from afm_core.features.ring import RingBuffer, RingOverflowError
+from tests.conftest import raw_payloads
+from tests.unit.test_messages import _corrupt_header
+
+FS, F = 250e6, 166e3
+
+
+def run(node, payloads):
+    outs = []
+    for _, _, p in payloads:
+        outs += node.process_payload(p, 0)
+    periods = [(msg, a) for name, msg, a in outs if name == keys.PERIODS]
+    windows = [(msg, a) for name, msg, a in outs if name == keys.WINDOWS]
+    return periods, windows
+
+
+def cat(parts, name):
+    return np.concatenate([a[name] for _, a in parts])
+
+
+def expected_bounds(payloads) -> np.ndarray:
+    """Absolute positions of drive phase 0 in the samples sent, from the chunk headers."""
+    out = []
+    for msg, _, _ in payloads:
+        length = msg.sample_rate_hz / msg.drive_frequency_hz
+        first = (-msg.drive_phase_rad) % (2 * math.pi) / (2 * math.pi) * length
+        out += list(
+            msg.first_sample
+            + first
+            + length * np.arange(int((msg.n_samples - first) // length) + 1)
+        )
+    b = np.array(out)
+    end = payloads[-1][0].first_sample + payloads[-1][0].n_samples
+    return b[b < end]
+
+
+def test_every_period_is_measured_once(small_table) -> None:
+    plan, table = small_table
+    payloads = raw_payloads(table, plan)
+    node = FeaturizerNode(FeaturizerConfig(thin=10))
+    periods, windows = run(node, payloads)
+    index = cat(periods, "period_index")
+    np.testing.assert_array_equal(index, np.arange(index[0], index[0] + index.size))
+    bounds = expected_bounds(payloads)
+    # every period sent with the derivative's margin on both sides: nothing else is lost
+    end = payloads[-1][0].first_sample + payloads[-1][0].n_samples
+    ok = (bounds[:-1] - node._margin >= 0) & (bounds[1:] + node._margin <= end)
+    assert index.size == ok.sum() >= bounds.size - 3
+    np.testing.assert_allclose(cat(periods, "start_sample"), bounds[:-1][ok], atol=1e-6)
+    widx = cat(windows, "period_index")
+    np.testing.assert_array_equal(widx, index[index % 10 == 0])
+    assert all(msg.thin == 10 for msg, _ in windows)
+    assert node.counters["rejected"] == 0 and node.counters["gaps"] == 0
+
+
+def test_scalars_match_the_simulators_truth(small_table) -> None:
+    plan, table = small_table
+    payloads = raw_payloads(table, plan, snr_db=None)
+    periods, _ = run(FeaturizerNode(), payloads)
+    f = cat(periods, "drive_frequency_hz")
+    amp = cat(periods, "amplitude_nm")
+    r = table.result
+    for s in range(r.n_steps):
+        sel = np.abs(f - r.drive_frequency_hz[s]) < 1e-3
+        assert sel.sum() > 10
+        # bin means of 128 bins smooth the orbit's sharpest turn a little: 0.5 %
+        assert np.median(amp[sel]) == pytest.approx(r.amplitude[s] * r.nm_per_unit, rel=5e-3)
+
+
+def test_harmonic_amplitudes_of_a_known_signal() -> None:
+    amps = {1: 8.0, 2: 0.3, 6: 0.05, 17: 0.01}
+    n = 65536
+    t = np.arange(n) / FS
+    u = sum(a * np.cos(2 * np.pi * k * F * t + 0.3 * k) for k, a in amps.items())
+    lsb = 1 / 8192 * 20.0
+    chunk = m.RawChunk.make(
+        instrument="sim0",
+        run_id="h",
+        seq=0,
+        t_ns=0,
+        first_sample=0,
+        n_samples=n,
+        sample_rate_hz=FS,
+        adc_bits=16,
+        volts_per_lsb=1 / 8192,
+        nm_per_volt=20.0,
+        drive_frequency_hz=F,
+        drive_phase_rad=0.0,
+        drive_amplitude_nm=0.0,
+        sweep_step=0,
+    )
+    counts = np.round(u / lsb).astype(np.int16)
+    outs = FeaturizerNode().process(chunk, counts, 0)
+    harm = outs[0][2]["harmonics_nm"]
+    for j, k in enumerate([1, 2, 6, 17]):
+        # quantisation (0.0024 nm) bounds what the smallest harmonic can be measured to
+        assert np.median(harm[:, j]) == pytest.approx(amps[k], rel=0.03, abs=2e-3)
+
+
+def test_derivative_error_on_a_sine_with_harmonics() -> None:
+    n = 8000
+    i = np.arange(n)
+    w = 2 * np.pi * F / FS
+    comps = [(1, 10.0), (6, 0.5), (17, 0.05), (30, 0.01)]
+    u = sum(a * np.sin(k * w * i) for k, a in comps).astype(np.float32)
+    du = sum(a * k * w * FS * np.cos(k * w * i) for k, a in comps)
+    d = Derivative()
+    length = FS / F
+    b0 = 2000.25
+    win = d.window_at(u, b0, b0 + length, 300, FS)
+    pos = b0 + length * np.arange(300) / 300
+    exact_u = sum(a * np.sin(k * w * pos) for k, a in comps)
+    exact_du = sum(a * k * w * FS * np.cos(k * w * pos) for k, a in comps)
+    scale = np.max(np.abs(du))
+    # float32 samples and linear interpolation between samples bound the error
+    assert np.max(np.abs(win[1] - exact_du)) / scale < 2e-3
+    assert np.max(np.abs(win[0] - exact_u)) < 1e-3 * 10.0
+    # and the 17th harmonic's share of u-dot is right: project on it
+    c17 = 2 * np.mean(win[1] * np.cos(17 * w * pos))
+    assert c17 == pytest.approx(0.05 * 17 * w * FS, rel=0.02)
+
+
+def test_ring_buffer_wraps_round_without_changing_results(small_table) -> None:
+    plan, table = small_table
+    payloads = raw_payloads(table, plan, n_chunks=40)
+    big = FeaturizerNode(FeaturizerConfig(capacity=1 << 22))
+    small = FeaturizerNode(FeaturizerConfig(capacity=65536 + 20000))
+    pb, wb = run(big, payloads)
+    ps, ws = run(small, payloads)
+    assert small.ring.wraps > 30 and big.ring.wraps == 0
+    for name in ("period_index", "amplitude_nm", "harmonics_nm"):
+        np.testing.assert_array_equal(cat(pb, name), cat(ps, name))
+    np.testing.assert_array_equal(cat(wb, "windows"), cat(ws, "windows"))
+
+
+def test_ring_buffer_unit() -> None:
+    r = RingBuffer(10)
+    r.reset(100)
+    r.write(np.arange(6))
+    r.consume(104)
+    r.write(np.arange(6, 12))  # wraps: the two kept samples move to the front
+    assert r.wraps == 1 and r.start == 104 and r.end == 112
+    np.testing.assert_array_equal(r.view(), np.arange(4, 12))
+    with pytest.raises(RingOverflowError):
+        r.write(np.arange(3))
+
+
+def test_a_dropped_chunk_is_a_gap_no_period_spans(small_table) -> None:
+    plan, table = small_table
+    payloads = raw_payloads(table, plan, n_chunks=12)
+    lost = payloads[5][0]
+    node = FeaturizerNode(FeaturizerConfig(thin=1))
+    periods, windows = run(node, payloads[:5] + payloads[6:])
+    assert node.counters["gaps"] == 1
+    assert node.counters["samples_lost"] == lost.n_samples
+    starts = cat(periods, "start_sample")
+    ends = starts + FS / cat(periods, "drive_frequency_hz")
+    hole = (lost.first_sample, lost.first_sample + lost.n_samples)
+    assert not np.any((ends > hole[0]) & (starts < hole[1]))
+    w_starts = cat(windows, "start_sample")
+    assert not np.any((w_starts + 1600 > hole[0]) & (w_starts < hole[1]))
+    assert np.any(starts > hole[1])  # and it carried on after the gap
+
+
+def _bad_chunks(last: m.RawChunk, samples: np.ndarray) -> dict[str, bytes]:
+    """Malformed versions of the chunk that would follow ``last``."""
+    enc = m.encode
+    good = last.model_copy(
+        update={"seq": last.seq + 1, "first_sample": last.first_sample + last.n_samples}
+    )
+    beyond = samples.copy()
+    beyond[10] = 9000  # beyond 14 bits
+    return {
+        "bad_magic": b"\x00" * 64,
+        "truncated": bytes(enc(good, {"samples": samples}))[:200],
+        "out_of_range": enc(good, {"samples": beyond}),
+        "sample_rate_change": enc(
+            good.model_copy(update={"sample_rate_hz": 125e6}), {"samples": samples}
+        ),
+        "calibration_change": enc(
+            good.model_copy(update={"nm_per_volt": 40.0}), {"samples": samples}
+        ),
+        "out_of_order": enc(last.model_copy(update={"seq": last.seq - 1}), {"samples": samples}),
+        "overlap": enc(
+            good.model_copy(update={"first_sample": last.first_sample}), {"samples": samples}
+        ),
+        "unexpected_type": enc(
+            m.RunStop.make(
+                instrument="sim0",
+                run_id="run1",
+                seq=0,
+                t_ns=0,
+                status="completed",
+                chunks=0,
+                samples=0,
+            )
+        ),
+        "wrong_length": _corrupt_header(
+            enc(good, {"samples": samples}), lambda h: h.update(n_samples=good.n_samples + 7)
+        ),
+    }
+
+
+def test_malformed_chunks_are_rejected_counted_and_survived(small_table) -> None:
+    plan, table = small_table
+    payloads = raw_payloads(table, plan, n_chunks=8)
+    node = FeaturizerNode()
+    seen = []
+    node.on_reject = lambda reason, detail: seen.append(reason)
+    run(node, payloads[:4])
+    good, arrays, _ = payloads[3]
+    bad = _bad_chunks(good, arrays["samples"])
+    for payload in bad.values():
+        assert node.process_payload(payload, 0) == []
+    kinds = {k for k in node.counters if k.startswith("rejected_")}
+    assert len(kinds) >= 6, node.counters
+    assert node.counters["rejected"] == len(bad) == len(seen)
+    periods, _ = run(node, payloads[4:])  # and the stream goes on
+    assert sum(msg.n_periods for msg, _ in periods) > 100
+
+
+def test_zero_crossing_fallback_when_chunks_carry_no_phase(small_table) -> None:
+    plan, table = small_table
+    payloads = raw_payloads(table, plan, n_chunks=20)
+    stripped = []
+    for msg, arrays, _ in payloads:
+        msg = msg.model_copy(update={"drive_phase_rad": None})
+        stripped.append((msg, arrays, m.encode(msg, arrays)))
+    periods, windows = run(FeaturizerNode(), stripped)
+    assert all(msg.cut == "zero_crossing" for msg, _ in periods)
+    n = sum(msg.n_periods for msg, _ in periods)
+    truth = expected_bounds(payloads).size
+    assert abs(n - truth) <= 3  # not the 5x too many of plain zero crossings on noise
+    f = cat(periods, "drive_frequency_hz")
+    assert np.median(np.abs(f / payloads[0][0].drive_frequency_hz - 1)) < 0.01
