@@ -239,7 +239,7 @@ def test_zero_crossing_fallback_when_chunks_carry_no_phase(small_table) -> None:
     for msg, arrays, _ in payloads:
         msg = msg.model_copy(update={"drive_phase_rad": None})
         stripped.append((msg, arrays, m.encode(msg, arrays)))
-    periods, windows = run(FeaturizerNode(), stripped)
+    periods, _ = run(FeaturizerNode(), stripped)
     assert all(msg.cut == "zero_crossing" for msg, _ in periods)
     n = sum(msg.n_periods for msg, _ in periods)
     truth = expected_bounds(payloads).size
