@@ -80,3 +80,194 @@ def bench_sim(
             "max_abs_u_difference": float(np.max(np.abs(slow.u - fast.u))),
         }
     return out
+
+
+REALTIME_SPS = 250e6
+
+
+def _stream_plan(seconds: float, chunk: int, fs: float):
+    """A sweep of 20 steps lasting about ``seconds`` of signal."""
+    from afm_core.messages import SweepPlan
+
+    steps = 10  # forward and backward: 20 steps
+    dwell = max(seconds / (2 * steps), chunk / fs)
+    return SweepPlan(start_hz=164.5e3, stop_hz=169e3, step_hz=500, dwell_s=dwell, repeats=1)
+
+
+def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float = 1.0) -> dict:
+    """(1) emulator alone, (2) emulator -> featurizer over Zenoh (two processes, pace
+    max), (3) featurizer node alone, each as a ratio to 250 MS/s real time."""
+    import json
+    import socket
+    import subprocess
+    import sys
+    import threading
+
+    from afm_core import keys
+    from afm_core import messages as m
+    from afm_core.features.node import FeaturizerNode
+    from afm_core.sim.fpga import AdcConfig, FpgaEmulator, build_table
+    from afm_core.transport import Session, TransportConfig
+
+    fs = REALTIME_SPS
+    adc = AdcConfig(chunk_samples=chunk)
+    plan = _stream_plan(seconds, chunk, fs)
+    table = build_table(preset("dataset1"), plan, adc.orbit_points)
+    out: dict = {"benchmark": "stream", "chunk_samples": chunk, "machine": machine()}
+
+    # (1) the emulator alone (and with the frame encoding a publisher does)
+    emu = FpgaEmulator(table, adc, plan.model_copy(update={"repeats": 0}), "bench", "b")
+    emu.step(0)
+    n = max(8, int(node_seconds * fs / chunk))
+    payloads = []
+    t = time.perf_counter()
+    for _ in range(n):
+        emu.step(0)
+    gen_s = time.perf_counter() - t
+    t = time.perf_counter()
+    for _ in range(n):
+        for name, msg, arrays in emu.step(0):
+            if name == keys.RAW:
+                payloads.append(m.encode(msg, arrays))
+    enc_s = time.perf_counter() - t
+    samples = n * chunk
+    out["emulator"] = {
+        "msps": round(samples / gen_s / 1e6, 1),
+        "ratio_to_realtime": round(samples / gen_s / fs, 2),
+        "with_encoding_ratio": round(samples / enc_s / fs, 2),
+        "target_ratio": 2.0,
+    }
+
+    # (3) the featurizer node alone
+    node = FeaturizerNode()
+    node.process_payload(payloads[0], 0)
+    t = time.perf_counter()
+    for p in payloads[1:]:
+        node.process_payload(p, 0)
+    node_s = time.perf_counter() - t
+    samples = (len(payloads) - 1) * chunk
+    out["featurizer_node"] = {
+        "msps": round(samples / node_s / 1e6, 1),
+        "ratio_to_realtime": round(samples / node_s / fs, 2),
+        "periods_per_s": round(node.counters["periods_out"] / node_s),
+        "target_ratio": 2.0,
+    }
+
+    # (2) two processes over Zenoh, as fast as the featurizer takes it
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    sweep = [
+        "--start-hz",
+        str(plan.start_hz),
+        "--stop-hz",
+        str(plan.stop_hz),
+        "--step-hz",
+        str(plan.step_hz),
+        "--dwell",
+        str(plan.dwell_s),
+    ]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "services.fpga_sim",
+                "-l",
+                ep,
+                "--idle",
+                "--pace",
+                "max",
+                "--repeats",
+                "1",
+                "-q",
+                "--chunk",
+                str(chunk),
+                "--log-level",
+                "WARNING",
+                *sweep,
+            ]
+        ),
+        subprocess.Popen(
+            [sys.executable, "-m", "services.featurizer", "-e", ep, "--log-level", "WARNING"]
+        ),
+    ]
+    lock = threading.Lock()
+    seen: dict = {"periods": 0, "last": 0.0, "status": {}, "stop": None}
+
+    def on(key: str, payload: bytes) -> None:
+        _, name = keys.name_of(key)
+        d = m.decode(payload)
+        with lock:
+            if name == keys.PERIODS:
+                seen["periods"] += d.msg.n_periods
+                seen["last"] = time.perf_counter()
+            elif name.startswith("status/"):
+                seen["status"][d.msg.service] = d.msg
+            elif name == keys.RUN_STOP:
+                seen["stop"] = d.msg
+
+    try:
+        with Session(TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"])) as session:
+            for name in (keys.PERIODS, keys.RUN_STOP, "status/*"):
+                session.subscribe(keys.key(keys.DEFAULT_INSTRUMENT, name), on)
+            deadline = time.monotonic() + 60
+            while len(seen["status"]) < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            t0 = time.perf_counter()
+            session.query(
+                keys.key(keys.DEFAULT_INSTRUMENT, keys.CONTROL),
+                json.dumps({"command": "start"}).encode(),
+            )
+            deadline = time.monotonic() + 600
+            while time.monotonic() < deadline:
+                with lock:
+                    stop = seen["stop"]
+                    st = seen["status"].get("featurizer")
+                if stop and st and st.counters.get("samples_in", 0) >= stop.samples:
+                    break
+                time.sleep(0.05)
+            elapsed = seen["last"] - t0
+            time.sleep(1.2)  # one more status beat carries the final counters
+            feat = seen["status"]["featurizer"].counters
+            fpga = seen["status"]["fpga_sim"].counters
+            stop = seen["stop"]
+    finally:
+        for p in procs:
+            p.terminate()
+            p.wait(timeout=20)
+    samples = stop.samples if stop else 0
+    out["over_zenoh"] = {
+        "samples": samples,
+        "seconds": round(elapsed, 3),
+        "msps": round(samples / elapsed / 1e6, 1),
+        "ratio_to_realtime": round(samples / elapsed / fs, 2),
+        "chunks_published": stop.chunks if stop else 0,
+        "chunks_featurized": feat.get("chunks_ok", 0),
+        "gaps": feat.get("gaps", 0),
+        "rejected": feat.get("rejected", 0),
+        "periods_received": seen["periods"],
+        # where the time went, per chunk, inside each service (wall clock of its loop)
+        "fpga_sim_generate_ms_per_chunk": round(
+            fpga.get("generate_us", 0) / 1e3 / max(stop.chunks, 1), 3
+        )
+        if stop
+        else None,
+        "fpga_sim_publish_ms_per_chunk": round(
+            fpga.get("publish_us", 0) / 1e3 / max(stop.chunks, 1), 3
+        )
+        if stop
+        else None,
+        "featurizer_process_ms_per_chunk": round(
+            feat.get("process_us", 0) / 1e3 / max(feat.get("chunks_in", 1), 1), 3
+        ),
+        "featurizer_publish_ms_per_chunk": round(
+            feat.get("publish_us", 0) / 1e3 / max(feat.get("chunks_in", 1), 1), 3
+        ),
+        "realtime_budget_ms_per_chunk": round(chunk / fs * 1e3, 3),
+        "lossless": bool(stop)
+        and feat.get("chunks_ok", 0) == stop.chunks
+        and feat.get("gaps", 0) == 0,
+        "target_ratio": 1.0,
+    }
+    return out

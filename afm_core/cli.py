@@ -141,6 +141,13 @@ def _cmd_schemas(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_stream(args: argparse.Namespace) -> int:
+    from afm_core.bench import bench_stream
+
+    print(json.dumps(bench_stream(seconds=args.seconds, chunk=args.chunk), indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="afm",
@@ -229,6 +236,23 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--no-baseline", action="store_true", help="skip the time-marching baseline")
     bs.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     bs.set_defaults(func=_cmd_bench_sim)
+    bst = bench_sub.add_parser(
+        "stream",
+        help="emulator, featurizer and both over Zenoh, as ratios to 250 MS/s real time",
+        description="(1) the emulator's generation rate alone, (2) emulator -> featurizer as "
+        "two processes over Zenoh at --pace max, sustained, with loss counted, (3) the "
+        "featurizer node alone; targets 2x, 1x and 2x real time.",
+    )
+    bst.add_argument(
+        "--seconds",
+        type=float,
+        default=2.0,
+        help="seconds of signal for the two-process run (default: %(default)s)",
+    )
+    bst.add_argument(
+        "--chunk", type=int, default=262144, help="samples a chunk (default: %(default)s)"
+    )
+    bst.set_defaults(func=_cmd_bench_stream)
     return parser
 
 

@@ -51,8 +51,13 @@ def serve(
         item = inbox.get(timeout=0.2)
         if item is None:
             continue
-        for name, msg, arrays in node.process_payload(item[1], time.time_ns()):
+        t0 = time.perf_counter()
+        outputs = node.process_payload(item[1], time.time_ns())
+        t1 = time.perf_counter()
+        for name, msg, arrays in outputs:
             pubs[name].put(m.encode(msg, arrays))
+        node.counters["process_us"] += int(1e6 * (t1 - t0))
+        node.counters["publish_us"] += int(1e6 * (time.perf_counter() - t1))
     return 0
 
 

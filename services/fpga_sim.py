@@ -228,12 +228,18 @@ class FpgaSim:
         assert emu is not None
         fs = self.settings.adc.sample_rate_hz
         self.pacer.wait_until(emu.sample / fs)
-        for name, msg, arrays in emu.step(time.time_ns()):
+        t0 = time.perf_counter()
+        outputs = [(n, msg, m.encode(msg, a)) for n, msg, a in emu.step(time.time_ns())]
+        t1 = time.perf_counter()
+        for name, msg, payload in outputs:
             if name == keys.RAW and msg.seq in self.settings.drop_chunks:
                 self.counters["raw_dropped_on_purpose"] += 1
                 continue
-            self.pubs[name].put(m.encode(msg, arrays))
+            self.pubs[name].put(payload)
             self.counters[f"{name}_published"] += 1
+        t2 = time.perf_counter()
+        self.counters["generate_us"] += int(1e6 * (t1 - t0))
+        self.counters["publish_us"] += int(1e6 * (t2 - t1))
         self.counters["samples_published"] = emu.sample
         if emu.done:
             self.stop_run("completed", f"{self.settings.sweep.repeats} sweep(s) done")

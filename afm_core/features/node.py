@@ -24,9 +24,10 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.features.kernels import (
     Derivative,
-    counts_to_nm,
+    copy_counts,
     harmonic_matrix,
     period_scalars,
+    prefix_sums,
     upward_crossings,
 )
 from afm_core.features.ring import RingBuffer, RingOverflowError
@@ -70,7 +71,8 @@ class FeaturizerNode:
         self.config = c = config or FeaturizerConfig()
         self.counters: Counter[str] = Counter()
         self.on_reject = on_reject or (lambda reason, detail: None)
-        self.ring = RingBuffer(c.capacity)
+        self.ring = RingBuffer(c.capacity, dtype=np.int16)  # ADC counts
+        self._scale = 1.0  # nm per count of this run
         self.deriv = Derivative(c.savgol_window, c.savgol_order)
         harm = harmonic_matrix(c.n_bins, c.harmonic_orders)
         self._harm_re, self._harm_im = (
@@ -147,19 +149,19 @@ class FeaturizerNode:
             self.counters["samples_lost"] += chunk.first_sample - (self._expect_sample or 0)
         if gap or self._last_seq is None or cut != self._cut:
             self._restart_buffer(chunk.first_sample)
-        scale = np.float32(chunk.volts_per_lsb * chunk.nm_per_volt)
         try:
             room = self.ring.reserve(chunk.n_samples)
         except RingOverflowError as exc:  # unreachable given the size check; kept honest
             return self._reject("too_large", str(exc))
         limit = 2 ** (chunk.adc_bits - 1)
-        bad = counts_to_nm(samples, scale, limit, room)
-        if bad:  # nothing committed: the next chunk finds a gap and restarts the buffer
+        lo, hi = copy_counts(samples, room)
+        if lo < -limit or hi >= limit:  # nothing committed: the next chunk finds a gap
             return self._reject(
-                "out_of_range", f"{bad} counts beyond +-{limit} ({chunk.adc_bits} bits)"
+                "out_of_range", f"counts {lo}..{hi} beyond +-{limit} ({chunk.adc_bits} bits)"
             )
         self.ring.commit(chunk.n_samples)
         self._rate, self._calib, self._cut = chunk.sample_rate_hz, calib, cut
+        self._scale = chunk.volts_per_lsb * chunk.nm_per_volt
         self._last_seq = chunk.seq
         self._expect_sample = chunk.first_sample + chunk.n_samples
         self.counters["chunks_ok"] += 1
@@ -180,7 +182,7 @@ class FeaturizerNode:
     def _crossing_bounds(self, chunk: m.RawChunk) -> np.ndarray:
         # the new samples and the one before them, so a crossing between chunks is found
         prev = 1 if len(self.ring) > chunk.n_samples else 0
-        x = self.ring.view()[-chunk.n_samples - prev :]
+        x = self.ring.view()[-chunk.n_samples - prev :].astype(np.float32)
         coarse = x[::16]
         level = float(coarse.mean())
         amp = float(np.percentile(coarse, 99) - np.percentile(coarse, 1)) / 2
@@ -209,7 +211,14 @@ class FeaturizerNode:
             low = np.empty(n_per, dtype=np.float32)
             mean = np.empty(n_per, dtype=np.float32)
             harm = np.empty((n_per, len(c.harmonic_orders)), dtype=np.float32)
-            period_scalars(x, rel, c.n_bins, self._harm_re, self._harm_im, amp, low, mean, harm)
+            cs = np.empty(x.shape[0] + 1, dtype=np.int64)
+            prefix_sums(x, cs)
+            period_scalars(cs, rel, c.n_bins, self._harm_re, self._harm_im, amp, low, mean, harm)
+            scale = np.float32(self._scale)
+            amp *= scale
+            low *= scale
+            mean *= scale
+            harm *= scale
             index = self._period + np.arange(n_per, dtype=np.int64)
             freq = chunk.sample_rate_hz / np.diff(closed)
             scalars = m.PeriodScalars.make(
@@ -241,13 +250,13 @@ class FeaturizerNode:
             self.counters["periods_out"] += n_per
             pick = np.flatnonzero(index % c.thin == 0)
             if pick.size:
-                wins = np.stack(
-                    [
-                        self.deriv.window_at(
-                            x, rel[k], rel[k + 1], c.points_per_period, chunk.sample_rate_hz
-                        )
-                        for k in pick
-                    ]
+                wins = self.deriv.windows(
+                    x,
+                    rel[pick],
+                    rel[pick + 1],
+                    c.points_per_period,
+                    chunk.sample_rate_hz,
+                    self._scale,
                 )
                 windows = m.PeriodWindows.make(
                     instrument=chunk.instrument,

@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated
 
 import numba as nb
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.signal import resample
 
 from afm_core import keys
 from afm_core import messages as m
@@ -30,6 +31,12 @@ from afm_core.sim.sweep import SweepResult, run_sweep, sweep_omegas
 from afm_core.sim.truth import ModeRule
 
 NOISE_TABLE = 1 << 22
+#: Orbit table length (a power of two) and the fixed-point drive phase: 32 fractional
+#: bits of a table step, so sample positions are integer arithmetic without a modulo.
+TABLE_BITS = 11
+TABLE = 1 << TABLE_BITS
+PHASE_BITS = TABLE_BITS + 32
+PHASE_ONE = 1 << PHASE_BITS  # one drive period
 
 
 class AdcConfig(BaseModel):
@@ -79,6 +86,13 @@ class SweepTable:
     result: SweepResult
     orbit_nm: np.ndarray  # float32[S, N]: deflection u at drive phases 2 pi j / N, nm
     rule: ModeRule
+    #: float32[S, TABLE + 1]: each orbit resampled (band-limited, by FFT) onto TABLE
+    #: phases, with its phase-0 point repeated at the end: what the emulator reads
+    table_nm: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        tab = resample(self.orbit_nm.astype(np.float64), TABLE, axis=1).astype(np.float32)
+        self.table_nm = np.concatenate([tab, tab[:, :1]], axis=1)
 
     def steps(self) -> list[Step]:
         r = self.result
@@ -100,21 +114,24 @@ def build_table(
     return SweepTable(result, orbit, rule or ModeRule())
 
 
-@nb.njit(cache=True, parallel=True, nogil=True)
-def _synth(orbit, pos0, dpos, noise, noise_offset, inv_lsb, lo, hi, out):
-    """out[i] = quantised(orbit at table position pos0 + i dpos, linear, + noise)."""
-    n_tab = orbit.shape[0]
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _synth(tab, pos0, dpos, noise, noise_offset, lo, hi, out):
+    """out[i] = quantised(tab at phase pos0 + i dpos, linear, + noise), in ADC counts.
+
+    tab: float32[TABLE + 1] in counts; pos0, dpos: fixed-point phases (PHASE_BITS per
+    period). Integer phase, a contiguous noise read, no division: the loop vectorises
+    (measured here: 1.2 GS/s on two threads, 0.8 with a float phase and a modulo).
+    """
     mask = noise.shape[0] - 1
+    pmask = PHASE_ONE - 1
+    frac = np.float32(1.0 / 4294967296.0)
     for i in nb.prange(out.shape[0]):
-        pos = pos0 + i * dpos
-        pos -= math.floor(pos / n_tab) * n_tab
-        j = int(pos)
-        if j >= n_tab:
-            j = 0
-        fr = pos - j
-        j1 = j + 1 if j + 1 < n_tab else 0
-        v = orbit[j] + fr * (orbit[j1] - orbit[j]) + noise[(noise_offset + i) & mask]
-        c = round(v * inv_lsb)
+        pos = (pos0 + i * dpos) & pmask
+        j = pos >> 32
+        fr = np.float32(pos & 0xFFFFFFFF) * frac
+        a = tab[j]
+        v = a + fr * (tab[j + 1] - a) + noise[(noise_offset + i) & mask]
+        c = math.floor(v + np.float32(0.5))
         if c < lo:
             c = lo
         elif c > hi:
@@ -151,12 +168,14 @@ class FpgaEmulator:
         else:
             sigma = params.gap_nm / math.sqrt(2) / 10 ** (adc.snr_db / 20)
         self.noise_rms_nm = sigma
-        self._noise = (rng.standard_normal(NOISE_TABLE) * sigma).astype(np.float32)
+        inv_lsb = 1.0 / (adc.volts_per_lsb * adc.nm_per_volt)
+        # both tables in ADC counts, so a sample is a lookup, an add and a rounding
+        self._noise = (rng.standard_normal(NOISE_TABLE) * sigma * inv_lsb).astype(np.float32)
+        self._tab = (table.table_nm * inv_lsb).astype(np.float32)
         self._rng = rng
-        self._inv_lsb = 1.0 / (adc.volts_per_lsb * adc.nm_per_volt)
         self._lo, self._hi = -(2 ** (adc.adc_bits - 1)), 2 ** (adc.adc_bits - 1) - 1
         self._y_nm = params.y * params.gap_nm
-        self.phase = 0.0  # drive phase at the next sample, rad
+        self._phase = 0  # drive phase at the next sample, fixed point (PHASE_ONE a period)
         self.sample = 0  # index of the next sample since run start
         self.chunk = 0  # chunks published
         self.repeat = 0
@@ -164,6 +183,11 @@ class FpgaEmulator:
         self._left = self._chunks_per_step
         self._truth_seq = 0
         self._step_count = 0
+
+    @property
+    def phase(self) -> float:
+        """Drive phase at the next sample, rad in [0, 2 pi)."""
+        return 2 * math.pi * self._phase / PHASE_ONE
 
     @property
     def chunks_per_step(self) -> int:
@@ -215,13 +239,11 @@ class FpgaEmulator:
         n = self.adc.chunk_samples
         fs = self.adc.sample_rate_hz
         f = step.omega * self.table.result.f0_hz
-        orbit = self.table.orbit_nm[step.index]
-        n_tab = orbit.shape[0]
         samples = np.empty(n, dtype=np.int16)
-        pos0 = self.phase / (2 * math.pi) * n_tab
-        dpos = f / fs * n_tab
+        dpos = round(f / fs * PHASE_ONE)
         offset = int(self._rng.integers(0, NOISE_TABLE))
-        _synth(orbit, pos0, dpos, self._noise, offset, self._inv_lsb, self._lo, self._hi, samples)
+        tab = self._tab[step.index]
+        _synth(tab, self._phase, dpos, self._noise, offset, self._lo, self._hi, samples)
         chunk = m.RawChunk.make(
             instrument=self.instrument,
             run_id=self.run_id,
@@ -233,13 +255,13 @@ class FpgaEmulator:
             adc_bits=self.adc.adc_bits,
             volts_per_lsb=self.adc.volts_per_lsb,
             nm_per_volt=self.adc.nm_per_volt,
-            drive_frequency_hz=f,
+            drive_frequency_hz=dpos * fs / PHASE_ONE,  # exactly what was synthesised
             drive_phase_rad=self.phase,
             drive_amplitude_nm=self._y_nm,
             sweep_step=self._step_count,
         )
         out.append((keys.RAW, chunk, {"samples": samples}))
-        self.phase = math.fmod(self.phase + 2 * math.pi * f * n / fs, 2 * math.pi)
+        self._phase = (self._phase + n * dpos) % PHASE_ONE
         self.sample += n
         self.chunk += 1
         self._left -= 1

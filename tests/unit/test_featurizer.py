@@ -246,3 +246,15 @@ def test_zero_crossing_fallback_when_chunks_carry_no_phase(small_table) -> None:
     assert abs(n - truth) <= 3  # not the 5x too many of plain zero crossings on noise
     f = cat(periods, "drive_frequency_hz")
     assert np.median(np.abs(f / payloads[0][0].drive_frequency_hz - 1)) < 0.01
+
+
+def test_compiled_windows_equal_filtering_the_whole_period() -> None:
+    rng = np.random.default_rng(1)
+    x = rng.integers(-8000, 8000, 10000).astype(np.int16)
+    d = Derivative()
+    b0 = np.array([100.3, 3000.0, 6000.77])
+    b1 = b0 + 1506.02
+    fast = d.windows(x, b0, b1, 300, FS, 0.0024)
+    for w in range(3):
+        slow = d.window_at(x, b0[w], b1[w], 300, FS, 0.0024)
+        np.testing.assert_allclose(fast[w], slow, rtol=1e-4, atol=1e-3 * np.abs(slow).max())

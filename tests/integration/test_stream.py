@@ -1,0 +1,202 @@
+"""fpga_sim and featurizer as processes over real Zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.transport import QueryError, Session, TransportConfig
+
+SWEEP = ["--start-hz", "165000", "--stop-hz", "167000", "--step-hz", "500", "--dwell", "0.004"]
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+class Listener:
+    """A test-side peer that collects what the services publish."""
+
+    def __init__(self, endpoint: str, raw: bool = False) -> None:
+        self.session = Session(TransportConfig(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
+        self.lock = threading.Lock()
+        self.count: Counter[str] = Counter()
+        self.periods: list[tuple[m.Message, dict]] = []
+        self.windows: list[tuple[m.Message, dict]] = []
+        self.raw: list[m.RawChunk] = []
+        self.statuses: dict[str, m.Status] = {}
+        self.stopped = threading.Event()
+        names = [keys.PERIODS, keys.WINDOWS, keys.RUN_STOP, keys.TRUTH, "status/*"]
+        if raw:
+            names.append(keys.RAW)
+        for name in names:
+            self.session.subscribe(keys.key("sim0", name), self._on)
+
+    def _on(self, key: str, payload: bytes) -> None:
+        _, name = keys.name_of(key)
+        d = m.decode(payload)
+        with self.lock:
+            self.count[name] += 1
+            if name == keys.PERIODS:
+                self.periods.append((d.msg, {k: v.copy() for k, v in d.arrays.items()}))
+            elif name == keys.WINDOWS:
+                self.windows.append((d.msg, {k: v.copy() for k, v in d.arrays.items()}))
+            elif name == keys.RAW:
+                self.raw.append(d.msg)
+            elif name.startswith("status/"):
+                self.statuses[d.msg.service] = d.msg
+            elif name == keys.RUN_STOP:
+                self.stopped.set()
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                if predicate(self):
+                    return True
+            time.sleep(0.02)
+        return False
+
+    def control(self, **request) -> m.ControlReply:
+        replies = self.session.query(keys.key("sim0", keys.CONTROL), json.dumps(request).encode())
+        return m.ControlReply.model_validate_json(replies[0])
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def start(module: str, *args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", f"services.{module}", "--log-level", "WARNING", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def stop(proc: subprocess.Popen) -> int:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+@pytest.fixture
+def pipeline(request):
+    """fpga_sim (idle, pace max) and featurizer, connected; yields (listener, procs)."""
+    extra = getattr(request, "param", [])
+    ep = free_endpoint()
+    fpga = start(
+        "fpga_sim",
+        "-l",
+        ep,
+        "--idle",
+        "--pace",
+        "max",
+        "--repeats",
+        "1",
+        "-q",
+        "--chunk",
+        "131072",
+        *SWEEP,
+        *extra,
+    )
+    feat = start("featurizer", "-e", ep, "--thin", "10")
+    listener = Listener(ep, raw=True)
+    try:
+        ready = listener.wait_for(lambda s: {"fpga_sim", "featurizer"} <= set(s.statuses), 60)
+        assert ready, "services did not come up"
+        yield listener, {"fpga_sim": fpga, "featurizer": feat}
+    finally:
+        listener.close()
+        for p in (fpga, feat):
+            if p.poll() is None:
+                p.kill()
+
+
+def _cat(parts, name):
+    return np.concatenate([a[name] for _, a in parts])
+
+
+def test_every_period_accounted_for_across_processes(pipeline) -> None:
+    listener, procs = pipeline
+    reply = listener.control(command="start")
+    assert reply.ok and reply.state == "running"
+    assert listener.stopped.wait(60)
+    total = None
+    # the featurizer has every chunk the emulator published: wait for its last periods
+    assert listener.wait_for(
+        lambda s: s.statuses["featurizer"].counters.get("chunks_ok", 0) == len(s.raw) > 0, 30
+    )
+    raw = sorted(listener.raw, key=lambda c: c.seq)
+    assert [c.seq for c in raw] == list(range(len(raw)))
+    total = sum(c.n_samples for c in raw)
+    index = _cat(listener.periods, "period_index")
+    index.sort()
+    np.testing.assert_array_equal(index, np.arange(index[0], index[0] + index.size))
+    # periods in the samples sent: whole drive cycles, less the first (no left margin)
+    # and the one still open at the end
+    cycles = sum(c.n_samples * c.drive_frequency_hz / c.sample_rate_hz for c in raw)
+    assert abs(index.size - cycles) <= 3
+    windows = _cat(listener.windows, "period_index")
+    np.testing.assert_array_equal(np.sort(windows), index[index % 10 == 0])
+    status = listener.statuses["featurizer"]
+    assert status.counters.get("gaps", 0) == 0 and status.counters.get("rejected", 0) == 0
+    assert status.counters["samples_in"] == total
+    for name, proc in procs.items():
+        assert stop(proc) == 0, (name, proc.stderr.read())
+
+
+@pytest.mark.parametrize("pipeline", [["--drop-chunk", "7"]], indirect=True)
+def test_a_dropped_chunk_is_reported_and_no_window_spans_it(pipeline) -> None:
+    listener, procs = pipeline
+    assert listener.control(command="start").ok
+    assert listener.stopped.wait(60)
+    assert listener.wait_for(lambda s: s.statuses["featurizer"].counters.get("gaps", 0) == 1, 30)
+    raw = {c.seq: c for c in listener.raw}
+    assert 7 not in raw and 6 in raw and 8 in raw
+    hole = (raw[6].first_sample + raw[6].n_samples, raw[8].first_sample)
+    starts = _cat(listener.windows, "start_sample")
+    assert not np.any((starts + 1600 > hole[0]) & (starts < hole[1]))
+    pstarts = _cat(listener.periods, "start_sample")
+    assert not np.any((pstarts + 1600 > hole[0]) & (pstarts < hole[1]))
+    assert listener.statuses["featurizer"].counters["samples_lost"] == hole[1] - hole[0]
+    for proc in procs.values():
+        assert stop(proc) == 0
+
+
+def test_control_commands_and_clear_errors(pipeline) -> None:
+    listener, procs = pipeline
+    state = listener.control(command="state")
+    assert state.ok and state.state == "idle"
+    bad = listener.control(command="set_sweep")
+    assert not bad.ok and "needs a sweep" in bad.error
+    new = m.SweepPlan(start_hz=166e3, stop_hz=166.5e3, step_hz=500, dwell_s=0.001, repeats=1)
+    changed = listener.control(command="set_sweep", sweep=new.model_dump())
+    assert changed.ok and changed.sweep == new
+    refused = listener.control(command="stop")
+    assert not refused.ok and "not running" in refused.error
+    with pytest.raises(QueryError, match="bad request"):
+        garbled = listener.session.query(keys.key("sim0", keys.CONTROL), b"{nonsense")
+        reply = m.ControlReply.model_validate_json(garbled[0])
+        if not reply.ok:
+            raise QueryError(reply.error)
+    assert listener.control(command="start").ok
+    assert listener.stopped.wait(60)
+    for proc in procs.values():
+        assert stop(proc) == 0
