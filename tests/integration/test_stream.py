@@ -200,3 +200,24 @@ def test_control_commands_and_clear_errors(pipeline) -> None:
     assert listener.stopped.wait(60)
     for proc in procs.values():
         assert stop(proc) == 0
+
+
+def test_malformed_payloads_over_the_wire_are_counted_and_survived(pipeline) -> None:
+    from tests.unit.test_messages import MALFORMED
+
+    listener, procs = pipeline
+    pub = listener.session.publisher(keys.key("sim0", keys.RAW))
+    for make in MALFORMED.values():
+        pub.put(make())
+    assert listener.wait_for(
+        lambda s: s.statuses["featurizer"].counters.get("rejected", 0) == len(MALFORMED), 30
+    )
+    counters = listener.statuses["featurizer"].counters
+    assert len([k for k in counters if k.startswith("rejected_")]) >= 6
+    # still alive and working: a real run goes through afterwards
+    assert procs["featurizer"].poll() is None
+    assert listener.control(command="start").ok
+    assert listener.stopped.wait(60)
+    assert listener.wait_for(lambda s: len(s.periods) > 0, 30)
+    for proc in procs.values():
+        assert stop(proc) == 0
