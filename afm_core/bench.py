@@ -247,6 +247,7 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
         "gaps": feat.get("gaps", 0),
         "rejected": feat.get("rejected", 0),
         "periods_received": seen["periods"],
+        "raw_via_shared_memory": feat.get("raw_via_shm", 0),
         # where the time went, per chunk, inside each service (wall clock of its loop)
         "fpga_sim_generate_ms_per_chunk": round(
             fpga.get("generate_us", 0) / 1e3 / max(stop.chunks, 1), 3

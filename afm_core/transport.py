@@ -102,8 +102,11 @@ class Inbox:
         self._q: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize)
         self._closed = threading.Event()
         self.received = 0
+        self.via_shm = 0  # of those, how many came through shared memory
 
     def _push(self, sample: zenoh.Sample) -> None:
+        if sample.payload.as_shm() is not None:
+            self.via_shm += 1
         item = (str(sample.key_expr), sample.payload.to_bytes())
         while not self._closed.is_set():
             try:

@@ -49,6 +49,7 @@ def serve(
     inbox = session.inbox(keys.key(instrument, keys.RAW), maxsize=inbox_size)
     while not stopper.stopped:
         item = inbox.get(timeout=0.2)
+        node.counters["raw_via_shm"] = inbox.via_shm
         if item is None:
             continue
         t0 = time.perf_counter()

@@ -158,6 +158,8 @@ def test_every_period_accounted_for_across_processes(pipeline) -> None:
     status = listener.statuses["featurizer"]
     assert status.counters.get("gaps", 0) == 0 and status.counters.get("rejected", 0) == 0
     assert status.counters["samples_in"] == total
+    # Zenoh's shared memory carried the chunks (the first one or two go by TCP)
+    assert status.counters["raw_via_shm"] >= len(raw) - 3
     for name, proc in procs.items():
         assert stop(proc) == 0, (name, proc.stderr.read())
 
