@@ -186,10 +186,12 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
                 "--log-level",
                 "WARNING",
                 *sweep,
-            ]
+            ],
+            stdout=subprocess.DEVNULL,
         ),
         subprocess.Popen(
-            [sys.executable, "-m", "services.featurizer", "-e", ep, "--log-level", "WARNING"]
+            [sys.executable, "-m", "services.featurizer", "-e", ep, "--log-level", "WARNING"],
+            stdout=subprocess.DEVNULL,
         ),
     ]
     lock = threading.Lock()

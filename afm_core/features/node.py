@@ -50,7 +50,7 @@ class FeaturizerConfig(BaseModel):
     savgol_window: Annotated[int, Field(description="Savitzky-Golay window, samples")] = 31
     savgol_order: Annotated[int, Field(description="Savitzky-Golay polynomial order")] = 5
     capacity: Annotated[int, Field(description="Ring buffer capacity, samples", ge=4096)] = (
-        2 * 262144 + 16384
+        1 << 22  # 4 Mi samples (8 MiB): room for chunks up to about 4 M samples
     )
     hysteresis: Annotated[
         float,
