@@ -94,13 +94,48 @@ def _stream_plan(seconds: float, chunk: int, fs: float):
     return SweepPlan(start_hz=164.5e3, stop_hz=169e3, step_hz=500, dwell_s=dwell, repeats=1)
 
 
+def stream_commands(endpoint: str, sweep: list[str], chunk: int) -> dict[str, list[str]]:
+    """Command lines of an idle, unpaced fpga_sim listening on ``endpoint`` and a
+    featurizer connected to it: the two-process stream of the benchmark and the tests."""
+    import sys
+
+    return {
+        "fpga_sim": [
+            sys.executable,
+            "-m",
+            "services.fpga_sim",
+            "-l",
+            endpoint,
+            "--idle",
+            "--pace",
+            "max",
+            "--repeats",
+            "1",
+            "-q",
+            "--chunk",
+            str(chunk),
+            "--log-level",
+            "WARNING",
+            *sweep,
+        ],
+        "featurizer": [
+            sys.executable,
+            "-m",
+            "services.featurizer",
+            "-e",
+            endpoint,
+            "--log-level",
+            "WARNING",
+        ],
+    }
+
+
 def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float = 1.0) -> dict:
     """(1) emulator alone, (2) emulator -> featurizer over Zenoh (two processes, pace
     max), (3) featurizer node alone, each as a ratio to 250 MS/s real time."""
     import json
     import socket
     import subprocess
-    import sys
     import threading
 
     from afm_core import keys
@@ -168,31 +203,8 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
         str(plan.dwell_s),
     ]
     procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "services.fpga_sim",
-                "-l",
-                ep,
-                "--idle",
-                "--pace",
-                "max",
-                "--repeats",
-                "1",
-                "-q",
-                "--chunk",
-                str(chunk),
-                "--log-level",
-                "WARNING",
-                *sweep,
-            ],
-            stdout=subprocess.DEVNULL,
-        ),
-        subprocess.Popen(
-            [sys.executable, "-m", "services.featurizer", "-e", ep, "--log-level", "WARNING"],
-            stdout=subprocess.DEVNULL,
-        ),
+        subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
+        for cmd in stream_commands(ep, sweep, chunk).values()
     ]
     lock = threading.Lock()
     seen: dict = {"periods": 0, "last": 0.0, "status": {}, "stop": None}

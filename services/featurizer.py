@@ -72,7 +72,7 @@ def main(config: FeaturizerConfig, instrument: str, transport: TransportConfig) 
             SERVICE,
             lambda: node.counters,
             lambda: "running",
-            lambda: node._run or "",
+            lambda: node.run_id,
         ).start()
         try:
             return serve(node, session, instrument, stopper)

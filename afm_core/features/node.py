@@ -222,11 +222,7 @@ class FeaturizerNode:
             index = self._period + np.arange(n_per, dtype=np.int64)
             freq = chunk.sample_rate_hz / np.diff(closed)
             scalars = m.PeriodScalars.make(
-                instrument=chunk.instrument,
-                run_id=chunk.run_id,
-                seq=self._next(keys.PERIODS),
-                t_ns=t_ns,
-                source_seq=chunk.seq,
+                **self._envelope(chunk, keys.PERIODS, t_ns),
                 n_periods=n_per,
                 sample_rate_hz=chunk.sample_rate_hz,
                 harmonic_orders=list(c.harmonic_orders),
@@ -259,11 +255,7 @@ class FeaturizerNode:
                     self._scale,
                 )
                 windows = m.PeriodWindows.make(
-                    instrument=chunk.instrument,
-                    run_id=chunk.run_id,
-                    seq=self._next(keys.WINDOWS),
-                    t_ns=t_ns,
-                    source_seq=chunk.seq,
+                    **self._envelope(chunk, keys.WINDOWS, t_ns),
                     n_windows=int(pick.size),
                     points_per_period=c.points_per_period,
                     thin=c.thin,
@@ -289,7 +281,18 @@ class FeaturizerNode:
         ring.consume(math.floor(keep))
         return outputs
 
-    def _next(self, name: str) -> int:
+    def _envelope(self, chunk: m.RawChunk, name: str, t_ns: int) -> dict:
+        """The fields an output shares with the chunk it came from, and its own seq."""
         seq = self._seq_out[name]
         self._seq_out[name] = seq + 1
-        return seq
+        return dict(
+            instrument=chunk.instrument,
+            run_id=chunk.run_id,
+            seq=seq,
+            t_ns=t_ns,
+            source_seq=chunk.seq,
+        )
+
+    @property
+    def run_id(self) -> str:
+        return self._run or ""

@@ -6,7 +6,6 @@ import json
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections import Counter
@@ -16,6 +15,7 @@ import pytest
 
 from afm_core import keys
 from afm_core import messages as m
+from afm_core.bench import stream_commands
 from afm_core.transport import QueryError, Session, TransportConfig
 
 SWEEP = ["--start-hz", "165000", "--stop-hz", "167000", "--step-hz", "500", "--dwell", "0.004"]
@@ -78,13 +78,8 @@ class Listener:
         self.session.close()
 
 
-def start(module: str, *args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", f"services.{module}", "--log-level", "WARNING", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+def start(cmd: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def stop(proc: subprocess.Popen) -> int:
@@ -101,22 +96,9 @@ def pipeline(request):
     """fpga_sim (idle, pace max) and featurizer, connected; yields (listener, procs)."""
     extra = getattr(request, "param", [])
     ep = free_endpoint()
-    fpga = start(
-        "fpga_sim",
-        "-l",
-        ep,
-        "--idle",
-        "--pace",
-        "max",
-        "--repeats",
-        "1",
-        "-q",
-        "--chunk",
-        "131072",
-        *SWEEP,
-        *extra,
-    )
-    feat = start("featurizer", "-e", ep, "--thin", "10")
+    cmds = stream_commands(ep, [*SWEEP, *extra], 131072)
+    fpga = start(cmds["fpga_sim"])
+    feat = start([*cmds["featurizer"], "--thin", "10"])
     listener = Listener(ep, raw=True)
     try:
         ready = listener.wait_for(lambda s: {"fpga_sim", "featurizer"} <= set(s.statuses), 60)
