@@ -97,6 +97,7 @@ def _cmd_sim_sweep(args: argparse.Namespace) -> int:
         args.points,
         method=args.method,
         progress=_progress(args.quiet)("sweep", n),
+        transient_periods=args.transient_periods,
     )
     seconds = time.perf_counter() - t
     result.save(args.out)
@@ -189,6 +190,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=1500,
         help="samples per drive period in the output (1500 = 250 MHz at 166 kHz; default)",
+    )
+    sw.add_argument(
+        "--transient-periods",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also record the first K periods after each frequency step (default: 0)",
     )
     sw.add_argument("--out", default="sweep.npz", help="output .npz (default: %(default)s)")
     sw.add_argument("--plot", metavar="FILE.png", help="draw the paper's Fig. 2 for this sweep")

@@ -99,6 +99,8 @@ class SweepResult:
     period: np.ndarray  # int32[S]: 1 period-1, k period-k, 0 unresolved
     floquet_max: np.ndarray  # float64[S]: largest |Floquet multiplier| (nan: marched)
     periods_integrated: np.ndarray  # int32[S]: drive periods spent on the step
+    transient_q: np.ndarray  # float64[S, K, 3, N]: the first K periods after the step
+    transient_qdot: np.ndarray  # float64[S, K, 3, N]: their velocities (K = 0: none)
     y: float
     alpha0: float
     f0_hz: float
@@ -153,12 +155,19 @@ def run_sweep(
     method: str = "newton",
     march_tol: float = MARCH_TOL,
     progress: Callable[[int], None] | None = None,
+    transient_periods: int = 0,
 ) -> SweepResult:
     """Sweep the drive frequency over ``omegas`` (ascending) at constant ``params.y``.
 
     method: "newton" (default) or "march" (time marching to ``march_tol``, the slow
     reference). progress, when given, is called with 1 after every step.
+    transient_periods: also record the first K periods of the motion after each
+    frequency step, from the previous step's steady state (from the free-air state for
+    the first step): what a real sweep shows before it settles, and what a forecaster
+    must learn (steady orbits repeat exactly).
     """
+    if transient_periods < 0:
+        raise ValueError(f"transient_periods must be >= 0, got {transient_periods}")
     omegas = np.asarray(omegas, dtype=float)
     if omegas.ndim != 1 or omegas.size < 1 or np.any(np.diff(omegas) <= 0):
         raise ValueError("omegas must be a non-empty ascending 1-D sequence")
@@ -181,11 +190,19 @@ def run_sweep(
     period = np.empty(S, dtype=np.int32)
     floq = np.empty(S)
     used = np.empty(S, dtype=np.int32)
+    K = transient_periods
+    tq = np.empty((S, K, 3, n))
+    tqdot = np.empty((S, K, 3, n))
     x = linear_state(params, plan[0][0])
     last: list[tuple[float, np.ndarray]] = []  # the last two steady states of this direction
     for s, (w, d) in enumerate(plan):
         if s > 0 and d != plan[s - 1][1]:
             last = []  # turning round: the previous branch does not extrapolate
+        if K:
+            rec = np.empty((K * n, dynamics.STATE))
+            dynamics.integrate(x, w, p, K, steps, every, rec, np.empty(2))
+            tq[s] = rec[:, :3].reshape(K, n, 3).transpose(0, 2, 1)
+            tqdot[s] = rec[:, 3:].reshape(K, n, 3).transpose(0, 2, 1)
         guess = None
         if len(last) == 2:
             (w0, x0), (w1, x1) = last
@@ -224,6 +241,8 @@ def run_sweep(
         period=period,
         floquet_max=floq,
         periods_integrated=used,
+        transient_q=tq,
+        transient_qdot=tqdot,
         y=params.y,
         alpha0=params.alpha_0,
         f0_hz=params.f0_hz,

@@ -87,3 +87,19 @@ def test_whole_sweep_follows_the_same_branches_as_time_marching(d1_sweep) -> Non
     assert np.all(march.period == 1)
     # marching to 1e-7 a period leaves ~1e-5 (1e-7 / (1 - 0.99)) of its own error
     assert np.max(np.abs(newton.u - march.u)) < 1e-4
+
+
+def test_transient_periods_lead_from_the_last_orbit_to_the_new_one() -> None:
+    grid = sweep_omegas(0.995, 1.07, 0.005)  # forward along and off the tapping branch
+    r = run_sweep(preset("dataset1"), grid, "forward", 100, transient_periods=200)
+    assert r.transient_q.shape == (r.n_steps, 200, 3, 100)
+    u_t = r.transient_q.sum(axis=2)  # (S, K, N)
+    dist = np.sqrt(np.mean((u_t - r.u[:, None, :]) ** 2, axis=-1))  # to the steady orbit
+    # the first transient period starts where the previous steady orbit ended
+    np.testing.assert_allclose(r.transient_q[1:, 0, :, 0], r.q[:-1, :, 0], atol=1e-9)
+    # a step along the branch excites a transient that then settles (not monotonically:
+    # the drive's phase has to slip to the new orbit's first)
+    assert np.all(dist[1:, -1] < 0.5 * dist[1:].max(axis=1))
+    # after the jump off the branch the transient is a whole gap wide
+    jump = int(np.argmax(np.abs(np.diff(r.amplitude)))) + 1
+    assert r.omega[jump] > 1.05 and dist[jump, 0] > 0.5
