@@ -1,0 +1,135 @@
+"""Training and evaluation windows from simulated sweeps, shaped like the live stream.
+
+The featurizer publishes, per analysed period, u (nm) and u-dot (nm/s) at N drive
+phases starting at drive phase 0. The simulator gives the same quantities exactly:
+u = (q1 + q2 + q3) * gap_nm and u-dot = d/dtau(...) * gap_nm * omega0. Photodetector
+noise reaches the featurizer's windows through its Savitzky-Golay filter, so noise is
+added here with the standard deviations that filter gives for white noise of a given
+RMS (:func:`window_noise`), not as white noise on the window.
+
+A sequence per sweep step: the K transient periods recorded after the frequency step,
+then the steady orbit (which repeats exactly: forecasting it is trivial, the transients
+are what teach a forecaster). A sample is one period in and the first ``horizon``
+points of the next period out (the paper's Appendix A.2: 1500 in, 500 out).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from afm_core.sim.sweep import SweepResult
+from afm_core.sim.truth import ModeRule
+
+
+@dataclass
+class Windows:
+    """M samples: x float32[M, N, 2] (u nm, u-dot nm/s), y float32[M, H, 2], and per sample
+    its step, the period index within the step (-1: steady), Omega and the truth."""
+
+    x: np.ndarray
+    y: np.ndarray
+    step: np.ndarray  # int32[M]
+    period: np.ndarray  # int32[M]: 0.. for transient periods, -1 for the steady orbit
+    omega: np.ndarray  # float64[M]
+    ratio: np.ndarray  # float64[M, 2]: RMS(q2)/RMS(q1), RMS(q3)/RMS(q1) of the step
+    active: np.ndarray  # bool[M, 2]: modes 2 and 3 active under the rule
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+    def subset(self, mask: np.ndarray) -> Windows:
+        return Windows(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
+
+    @staticmethod
+    def concat(parts: list[Windows]) -> Windows:
+        return Windows(
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in Windows.__dataclass_fields__)
+        )
+
+
+def window_noise(noise_rms_nm: float, sample_rate_hz: float = 250e6) -> tuple[float, float]:
+    """(sigma of u, sigma of u-dot) in a featurizer window, for white photodetector noise
+    of ``noise_rms_nm`` per sample: the Savitzky-Golay filters' noise gains."""
+    from afm_core.features.kernels import Derivative
+
+    d = Derivative()
+    return (
+        noise_rms_nm * float(np.sqrt(np.sum(d._smooth**2))),
+        noise_rms_nm * sample_rate_hz * float(np.sqrt(np.sum(d._deriv**2))),
+    )
+
+
+def channels(q: np.ndarray, qdot: np.ndarray, gap_nm: float, omega0: float) -> np.ndarray:
+    """u (nm) and u-dot (nm/s) from modal coordinates [..., 3, N]: float32[..., N, 2]."""
+    u = q.sum(axis=-2) * gap_nm
+    du = qdot.sum(axis=-2) * gap_nm * omega0
+    return np.stack([u, du], axis=-1).astype(np.float32)
+
+
+def from_sweep(
+    r: SweepResult,
+    horizon: int | None = None,
+    steady_samples: int = 1,
+    noise_rms_nm: float = 0.0,
+    rng: np.random.Generator | None = None,
+    rule: ModeRule | None = None,
+) -> Windows:
+    """Samples of every step of ``r``: its transient periods (if recorded) in order, then
+    ``steady_samples`` copies of the steady orbit (each with its own noise)."""
+    rule = rule or ModeRule()
+    rng = rng or np.random.default_rng(0)
+    params = r.params
+    n = r.points_per_period
+    horizon = horizon or n // 3
+    omega0 = params.omega0_rad_s
+    steady = channels(r.q, r.qdot, params.gap_nm, omega0)  # (S, N, 2)
+    K = r.transient_q.shape[1]
+    trans = channels(r.transient_q, r.transient_qdot, params.gap_nm, omega0)  # (S, K, N, 2)
+    # a step's periods in order: K transient ones, then the steady orbit for the target
+    seq = np.concatenate([trans, np.repeat(steady[:, None], steady_samples + 1, axis=1)], axis=1)
+    x = seq[:, :-1]  # (S, K + steady_samples, N, 2)
+    y = seq[:, 1:, :horizon]
+    S, P = x.shape[:2]
+    period = np.tile(np.r_[np.arange(K), -np.ones(steady_samples, int)], S).astype(np.int32)
+    step = np.repeat(np.arange(S, dtype=np.int32), P)
+    x = x.reshape(S * P, n, 2).copy()
+    y = y.reshape(S * P, horizon, 2).copy()
+    if noise_rms_nm > 0:
+        su, sdu = window_noise(noise_rms_nm)
+        scale = np.array([su, sdu], dtype=np.float32)
+        x += rng.standard_normal(x.shape).astype(np.float32) * scale
+        y += rng.standard_normal(y.shape).astype(np.float32) * scale
+    ratio = np.stack([r.ratio(2), r.ratio(3)], axis=1)[step]
+    return Windows(
+        x=x,
+        y=y,
+        step=step,
+        period=period,
+        omega=r.omega[step],
+        ratio=ratio,
+        active=rule.active(r.rms_q)[step],
+    )
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """Per-channel scale (and offset of u) the model sees: (x - offset) / scale."""
+
+    offset: tuple[float, float]
+    scale: tuple[float, float]
+
+    @staticmethod
+    def fit(x: np.ndarray) -> Normalisation:
+        mean = x.reshape(-1, 2).mean(axis=0)
+        std = x.reshape(-1, 2).std(axis=0)
+        return Normalisation((float(mean[0]), 0.0), (float(std[0]), float(std[1])))
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        return (
+            (x - np.asarray(self.offset, np.float32)) / np.asarray(self.scale, np.float32)
+        ).astype(np.float32)
+
+    def to_dict(self) -> dict:
+        return {"offset": list(self.offset), "scale": list(self.scale)}

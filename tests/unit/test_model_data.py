@@ -1,0 +1,55 @@
+"""Training windows from sweeps: the live stream's units and layout, transients first."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from afm_core.model.data import Normalisation, from_sweep, window_noise
+from afm_core.sim.params import preset
+from afm_core.sim.sweep import run_sweep, sweep_omegas
+
+
+@pytest.fixture(scope="module")
+def sweep():
+    return run_sweep(
+        preset("dataset1"), sweep_omegas(1.0, 1.02, 0.005), "forward", 120, transient_periods=4
+    )
+
+
+def test_layout_and_targets(sweep) -> None:
+    w = from_sweep(sweep, steady_samples=2)
+    S = sweep.n_steps
+    assert w.x.shape == (S * 6, 120, 2) and w.y.shape == (S * 6, 40, 2)
+    assert list(w.period[:6]) == [0, 1, 2, 3, -1, -1]
+    # the target of transient period k is the start of period k + 1
+    np.testing.assert_array_equal(w.y[0], w.x[1, :40])
+    # the last transient period's target is the steady orbit; steady targets repeat it
+    np.testing.assert_array_equal(w.y[3], w.x[4, :40])
+    np.testing.assert_array_equal(w.y[4], w.x[4, :40])
+    np.testing.assert_allclose(w.x[4, :, 0], sweep.u[0] * 10.0, rtol=1e-6)
+    assert np.all(w.step[:6] == 0) and np.all(w.omega[:6] == sweep.omega[0])
+
+
+def test_udot_is_the_time_derivative_of_u_in_nm_per_s(sweep) -> None:
+    w = from_sweep(sweep)
+    x = w.x[w.period == -1][0].astype(float)
+    f = sweep.drive_frequency_hz[0]
+    n = x.shape[0]
+    spectrum = np.fft.rfft(x[:, 0])
+    k = np.fft.rfftfreq(n, d=1 / n)
+    du = np.fft.irfft(spectrum * 2j * np.pi * k * f, n)  # spectral derivative, nm/s
+    np.testing.assert_allclose(x[:, 1], du, atol=2e-3 * np.abs(du).max())
+
+
+def test_noise_through_the_featurizers_filter(sweep) -> None:
+    su, sdu = window_noise(0.07)
+    assert 0 < su < 0.07 and sdu > 0
+    clean = from_sweep(sweep)
+    noisy = from_sweep(sweep, noise_rms_nm=0.07, rng=np.random.default_rng(3))
+    d = (noisy.x - clean.x).reshape(-1, 2)
+    assert d[:, 0].std() == pytest.approx(su, rel=0.05)
+    assert d[:, 1].std() == pytest.approx(sdu, rel=0.05)
+    norm = Normalisation.fit(noisy.x)
+    z = norm.apply(noisy.x).reshape(-1, 2)
+    assert abs(z[:, 0].mean()) < 1e-3 and z.std(axis=0) == pytest.approx([1, 1], rel=1e-3)
