@@ -134,6 +134,36 @@ def _group(sub, name: str, help: str):
     return group.add_subparsers(dest=f"{name}_command", metavar="SUBCOMMAND", required=True)
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from afm_core.model.train import PRESETS, train
+
+    p = PRESETS[args.preset]
+    model = p.model
+    if args.hidden or args.points:
+        model = dataclasses.replace(
+            model,
+            hidden=args.hidden or model.hidden,
+            points=args.points or model.points,
+            horizon=None,
+        )
+    over = {"model": model}
+    for name in ("epochs", "seed", "omega_step", "transient_periods"):
+        if getattr(args, name) is not None:
+            over[name] = getattr(args, name)
+    if args.y:
+        over["y_values"] = tuple(args.y)
+    manifest = train(
+        dataclasses.replace(p, **over),
+        args.out,
+        progress=_progress(args.quiet),
+        log=lambda line: print(line, file=sys.stderr),
+    )
+    print(json.dumps(manifest["metrics"], indent=2))
+    return 0
+
+
 def _cmd_schemas(args: argparse.Namespace) -> int:
     from afm_core.messages import SCHEMA_DIR, write_schemas
 
@@ -217,6 +247,29 @@ def build_parser() -> argparse.ArgumentParser:
     sw.set_defaults(func=_cmd_sim_sweep)
 
     _add_services(sub)
+    tr = sub.add_parser(
+        "train",
+        help="train the QRNN forecaster on simulated sweeps, export TorchScript + manifest",
+        description="Train the QRNN on dataset1 sweeps (transient periods after every step, "
+        "noise as the featurizer sees it), every 5th frequency held out; writes "
+        "checkpoint.pt, model.ts, model.json and loss.png to --out.",
+    )
+    tr.add_argument(
+        "--preset",
+        choices=["default", "paper"],
+        default="default",
+        help="default: 3 x 64 units, 300 points (CPU); paper: 3 x 352, 1500 (GPU)",
+    )
+    tr.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    tr.add_argument("--epochs", type=int, help="epochs (default: the preset's)")
+    tr.add_argument("--seed", type=int, help="seed (default: 0)")
+    tr.add_argument("--hidden", type=int, help="units per layer (default: the preset's)")
+    tr.add_argument("--points", type=int, help="points per period (default: the preset's)")
+    tr.add_argument("--y", type=float, action="append", help="drive amplitude, repeatable")
+    tr.add_argument("--omega-step", type=float, help="frequency step of the sweeps")
+    tr.add_argument("--transient-periods", type=int, help="periods recorded after each step")
+    tr.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    tr.set_defaults(func=_cmd_train)
     sc = sub.add_parser(
         "schemas",
         help="write the JSON Schema of every message (afm_core/schemas/ by default)",

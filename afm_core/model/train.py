@@ -1,0 +1,221 @@
+"""``afm train``: the QRNN forecaster trained on simulated sweeps (paper Appendix A.2/A.3).
+
+Data: dataset1 sweeps at several drive amplitudes, forward and backward, with the
+transient periods after every frequency step (steady orbits repeat exactly, so they
+alone teach nothing) and photodetector noise as the featurizer's windows carry it.
+Every fifth frequency is held out for validation. Adam, lr 1e-3, batch 25 (Table A.1);
+loss: mean squared error of the next horizon points of both channels, normalised.
+
+Writes to OUT: checkpoint.pt (weights, the config that rebuilds the model, the
+normalisation), model.ts + model.json (the TorchScript artifact and its manifest) and
+loss.png (the paper's Fig. 11). Forecast skill is reported against persistence (the
+next period predicted as a copy of this one).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from afm_core.model import export
+from afm_core.model.data import Normalisation, Windows, from_sweep
+from afm_core.model.qrnn import QRNN, QRNNConfig
+from afm_core.sim.params import preset
+from afm_core.sim.sweep import run_sweep, sweep_omegas
+
+
+@dataclass(frozen=True)
+class TrainPreset:
+    """A model size and the data it is trained on."""
+
+    name: str
+    model: QRNNConfig
+    y_values: tuple[float, ...] = (0.0063, 0.0041, 0.0031)
+    omega_step: float = 0.002
+    transient_periods: int = 20
+    noise_rms_nm: float = 0.035  # 0.5 % of a one-gap sine's RMS (7.07 nm)
+    epochs: int = 20
+    batch: int = 25
+    lr: float = 1e-3
+    seed: int = 0
+    holdout_every: int = 5
+
+
+PRESETS = {
+    # a CPU size: 3 x 64 units over 300 points a period
+    "default": TrainPreset("default", QRNNConfig(hidden=64, layers=3, points=300)),
+    # the paper's size: 3 x 352 units over 1500 points (about 13 GFLOP a window: a GPU size)
+    "paper": TrainPreset("paper", QRNNConfig(hidden=352, layers=3, points=1500), epochs=100),
+}
+
+
+@dataclass
+class History:
+    train: list[float] = field(default_factory=list)
+    val: list[float] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)
+
+
+def build_data(p: TrainPreset, progress: Callable[[str, int], Callable[[int], None] | None]):
+    """(train, validation) windows from dataset1 sweeps at p.y_values."""
+    rng = np.random.default_rng(p.seed)
+    base = preset("dataset1")
+    omegas = sweep_omegas(0.97, 1.07, p.omega_step)
+    parts = []
+    for y in p.y_values:
+        cb = progress(f"sweep y={y:g}", 2 * omegas.size)
+        r = run_sweep(
+            base.model_copy(update={"y": y}),
+            omegas,
+            "both",
+            p.model.points,
+            progress=cb,
+            transient_periods=p.transient_periods,
+        )
+        parts.append(
+            from_sweep(r, p.model.horizon, steady_samples=2, noise_rms_nm=p.noise_rms_nm, rng=rng)
+        )
+    w = Windows.concat(parts)
+    f_index = np.round((w.omega - 0.97) / p.omega_step).astype(int)
+    held = f_index % p.holdout_every == 0
+    return w.subset(~held), w.subset(held)
+
+
+def _tensors(w: Windows, norm: Normalisation) -> tuple[torch.Tensor, torch.Tensor]:
+    return torch.from_numpy(norm.apply(w.x)), torch.from_numpy(norm.apply(w.y))
+
+
+def persistence_nrmse(w: Windows) -> float:
+    """NRMSE of predicting the next horizon as the same phases of this period, over the
+    peak-to-peak of u (the baseline any forecaster must beat)."""
+    h = w.y.shape[1]
+    err = w.y[..., 0] - w.x[:, :h, 0]
+    ptp = np.ptp(w.x[..., 0], axis=1).mean()
+    return float(np.sqrt(np.mean(err**2)) / ptp)
+
+
+def model_nrmse(model: QRNN, w: Windows, norm: Normalisation) -> float:
+    x, _ = _tensors(w, norm)
+    with torch.no_grad():
+        pred = torch.cat([model(x[i : i + 256])[0] for i in range(0, len(x), 256)]).numpy()
+    pred_u = pred[..., 0] * norm.scale[0] + norm.offset[0]
+    err = w.y[..., 0] - pred_u
+    ptp = np.ptp(w.x[..., 0], axis=1).mean()
+    return float(np.sqrt(np.mean(err**2)) / ptp)
+
+
+def train(
+    p: TrainPreset,
+    out: str | Path,
+    progress: Callable[[str, int], Callable[[int], None] | None] = lambda label, n: None,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Train preset ``p`` and write its checkpoint, artifact, manifest and loss plot."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(p.seed)
+    # Gradients shrink by f at every step back through the recurrence into float32
+    # denormals, which the CPU handles ~7x slower (measured: 606 -> 87 ms a step).
+    torch.set_flush_denormal(True)
+    t0 = time.perf_counter()
+    tr, va = build_data(p, progress)
+    norm = Normalisation.fit(tr.x)
+    xt, yt = _tensors(tr, norm)
+    xv, yv = _tensors(va, norm)
+    log(
+        f"data: {len(tr)} training and {len(va)} validation windows "
+        f"({time.perf_counter() - t0:.1f} s)"
+    )
+    model = QRNN(p.model)
+    opt = torch.optim.Adam(model.parameters(), lr=p.lr)
+    gen = torch.Generator().manual_seed(p.seed)
+    hist = History()
+    for epoch in range(p.epochs):
+        model.train()
+        order = torch.randperm(len(xt), generator=gen)
+        cb = progress(f"epoch {epoch + 1}/{p.epochs}", len(order))
+        total = 0.0
+        for i in range(0, len(order), p.batch):
+            idx = order[i : i + p.batch]
+            loss = torch.mean((model(xt[idx])[0] - yt[idx]) ** 2)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+            if cb:
+                cb(len(idx))
+        model.eval()
+        with torch.no_grad():
+            val = float(torch.mean((model(xv)[0] - yv) ** 2))
+        hist.train.append(total / len(xt))
+        hist.val.append(val)
+        hist.seconds.append(time.perf_counter() - t0)
+        log(f"epoch {epoch + 1}: train {hist.train[-1]:.4g}  validation {val:.4g}")
+
+    transient = va.subset(va.period >= 0)
+    metrics = {
+        "validation_mse_normalised": hist.val[-1],
+        "transient_nrmse": model_nrmse(model, transient, norm),
+        "transient_persistence_nrmse": persistence_nrmse(transient),
+    }
+    metrics["transient_skill_vs_persistence"] = 1 - (
+        metrics["transient_nrmse"] / metrics["transient_persistence_nrmse"]
+    )
+    manifest = {
+        "preset": p.name,
+        "model": p.model.to_dict(),
+        "points_per_period": p.model.points,
+        "channels": ["u_nm", "udot_nm_per_s"],
+        "normalisation": norm.to_dict(),
+        "training": {
+            "data": f"dataset1, y in {list(p.y_values)}, Omega 0.97..1.07 step "
+            f"{p.omega_step}, forward and backward, {p.transient_periods} transient periods "
+            f"a step, noise {p.noise_rms_nm} nm RMS; every {p.holdout_every}th frequency "
+            "held out",
+            "epochs": p.epochs,
+            "batch": p.batch,
+            "lr": p.lr,
+            "seed": p.seed,
+            "train_windows": len(tr),
+            "validation_windows": len(va),
+            "seconds": hist.seconds[-1] if hist.seconds else 0.0,
+        },
+        "metrics": metrics,
+        "history": {"train": hist.train, "validation": hist.val},
+    }
+    torch.save(
+        {
+            "config": p.model.to_dict(),
+            "state_dict": model.state_dict(),
+            "normalisation": norm.to_dict(),
+        },
+        out / "checkpoint.pt",
+    )
+    export.save(model, out / "model.ts", manifest)
+    plot_losses(hist, out / "loss.png", p.name)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    return manifest
+
+
+def plot_losses(hist: History, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), constrained_layout=True)
+    epochs = np.arange(1, len(hist.train) + 1)
+    ax.semilogy(epochs, hist.train, label="training")
+    ax.semilogy(epochs, hist.val, label="validation (held-out frequencies)")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE (normalised)")
+    ax.set_title(f"QRNN {title}")
+    ax.legend()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
