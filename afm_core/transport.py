@@ -9,7 +9,10 @@ Everything a recorder takes and nothing may lose goes RELIABLE with congestion c
 BLOCK: under load a publisher waits rather than drops (the default DROP loses
 messages). Payloads above 3 KiB use Zenoh's shared memory, which 1.10 enables by default
 between processes on one host (measured 2-4x faster than TCP here); ``shm_pool_mib``
-sizes its pool.
+sizes its pool. Measured on the raw stream: with Zenoh's 16 MiB default or 64 MiB about
+half the 512 KiB chunks fell back to TCP (the pool was still held by chunks in flight);
+256 MiB carried 97 % and ran the two-process stream 15 % faster; 1 GiB ran 2.5x slower
+(fresh pages faulted in across the whole pool).
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ class TransportConfig(BaseModel):
     multicast_scouting: Annotated[bool, Field(description="Multicast scouting")] = False
     shm_pool_mib: Annotated[
         int | None, Field(description="Shared-memory pool size, MiB (None: Zenoh's default)", ge=1)
-    ] = 64
+    ] = 256
 
 
 def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
