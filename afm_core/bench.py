@@ -94,9 +94,11 @@ def _stream_plan(seconds: float, chunk: int, fs: float):
     return SweepPlan(start_hz=164.5e3, stop_hz=169e3, step_hz=500, dwell_s=dwell, repeats=1)
 
 
-def stream_commands(endpoint: str, sweep: list[str], chunk: int) -> dict[str, list[str]]:
-    """Command lines of an idle, unpaced fpga_sim listening on ``endpoint`` and a
-    featurizer connected to it: the two-process stream of the benchmark and the tests."""
+def stream_commands(
+    endpoint: str, sweep: list[str], chunk: int, pace: str = "max"
+) -> dict[str, list[str]]:
+    """Command lines of an idle fpga_sim listening on ``endpoint`` and a featurizer
+    connected to it: the two-process stream of the benchmark and the tests."""
     import sys
 
     return {
@@ -108,7 +110,7 @@ def stream_commands(endpoint: str, sweep: list[str], chunk: int) -> dict[str, li
             endpoint,
             "--idle",
             "--pace",
-            "max",
+            pace,
             "--repeats",
             "1",
             "-q",
@@ -133,16 +135,11 @@ def stream_commands(endpoint: str, sweep: list[str], chunk: int) -> dict[str, li
 def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float = 1.0) -> dict:
     """(1) emulator alone, (2) emulator -> featurizer over Zenoh (two processes, pace
     max), (3) featurizer node alone, each as a ratio to 250 MS/s real time."""
-    import json
-    import socket
-    import subprocess
-    import threading
 
     from afm_core import keys
     from afm_core import messages as m
     from afm_core.features.node import FeaturizerNode
     from afm_core.sim.fpga import AdcConfig, FpgaEmulator, build_table
-    from afm_core.transport import Session, TransportConfig
 
     fs = REALTIME_SPS
     adc = AdcConfig(chunk_samples=chunk)
@@ -188,7 +185,27 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
         "target_ratio": 2.0,
     }
 
-    # (2) two processes over Zenoh, as fast as the featurizer takes it
+    # (2) two processes over Zenoh: as fast as the featurizer takes it (the target), and
+    # paced in real time (what an instrument does)
+    out["over_zenoh"] = _two_processes(plan, chunk, "max")
+    out["over_zenoh"]["target_ratio"] = 1.0
+    out["over_zenoh_realtime_pace"] = _two_processes(plan, chunk, "realtime")
+    return out
+
+
+def _two_processes(plan, chunk: int, pace: str) -> dict:
+    """fpga_sim -> featurizer over Zenoh for one run of ``plan``, measured from a third
+    peer: throughput, loss, and where each service spent its time per chunk."""
+    import json
+    import socket
+    import subprocess
+    import threading
+
+    from afm_core import keys
+    from afm_core import messages as m
+    from afm_core.transport import Session, TransportConfig
+
+    fs = REALTIME_SPS
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
@@ -204,10 +221,17 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
     ]
     procs = [
         subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
-        for cmd in stream_commands(ep, sweep, chunk).values()
+        for cmd in stream_commands(ep, sweep, chunk, pace).values()
     ]
     lock = threading.Lock()
-    seen: dict = {"periods": 0, "last": 0.0, "status": {}, "stop": None}
+    seen: dict = {
+        "periods": 0,
+        "last": 0.0,
+        "status": {},
+        "stop": None,
+        "stop_t": 0.0,
+        "first": None,
+    }
 
     def on(key: str, payload: bytes) -> None:
         _, name = keys.name_of(key)
@@ -216,10 +240,14 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
             if name == keys.PERIODS:
                 seen["periods"] += d.msg.n_periods
                 seen["last"] = time.perf_counter()
+                seen["last_seq"] = d.msg.source_seq
+                if seen["first"] is None:
+                    seen["first"] = (seen["last"], d.msg.source_seq)
             elif name.startswith("status/"):
                 seen["status"][d.msg.service] = d.msg
             elif name == keys.RUN_STOP:
                 seen["stop"] = d.msg
+                seen["stop_t"] = time.perf_counter()
 
     try:
         with Session(TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"])) as session:
@@ -251,11 +279,24 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
             p.terminate()
             p.wait(timeout=20)
     samples = stop.samples if stop else 0
-    out["over_zenoh"] = {
+    chunks = max(stop.chunks if stop else 0, 1)
+    fed = max(feat.get("chunks_in", 1), 1)
+    return {
+        "pace": pace,
         "samples": samples,
         "seconds": round(elapsed, 3),
         "msps": round(samples / elapsed / 1e6, 1),
         "ratio_to_realtime": round(samples / elapsed / fs, 2),
+        # the same from the first periods message to the last: without the start-up
+        # (loading the compiled kernels, the first chunk)
+        "sustained_ratio": round(
+            (seen["last_seq"] - seen["first"][1]) * chunk / (seen["last"] - seen["first"][0]) / fs,
+            2,
+        )
+        if seen["first"]
+        else 0.0,
+        # how long after the run's last chunk was published its last periods arrived
+        "drain_after_stop_s": round(seen["last"] - seen["stop_t"], 3),
         "chunks_published": stop.chunks if stop else 0,
         "chunks_featurized": feat.get("chunks_ok", 0),
         "gaps": feat.get("gaps", 0),
@@ -263,26 +304,12 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
         "periods_received": seen["periods"],
         "raw_via_shared_memory": feat.get("raw_via_shm", 0),
         # where the time went, per chunk, inside each service (wall clock of its loop)
-        "fpga_sim_generate_ms_per_chunk": round(
-            fpga.get("generate_us", 0) / 1e3 / max(stop.chunks, 1), 3
-        )
-        if stop
-        else None,
-        "fpga_sim_publish_ms_per_chunk": round(
-            fpga.get("publish_us", 0) / 1e3 / max(stop.chunks, 1), 3
-        )
-        if stop
-        else None,
-        "featurizer_process_ms_per_chunk": round(
-            feat.get("process_us", 0) / 1e3 / max(feat.get("chunks_in", 1), 1), 3
-        ),
-        "featurizer_publish_ms_per_chunk": round(
-            feat.get("publish_us", 0) / 1e3 / max(feat.get("chunks_in", 1), 1), 3
-        ),
+        "fpga_sim_generate_ms_per_chunk": round(fpga.get("generate_us", 0) / 1e3 / chunks, 3),
+        "fpga_sim_publish_ms_per_chunk": round(fpga.get("publish_us", 0) / 1e3 / chunks, 3),
+        "featurizer_process_ms_per_chunk": round(feat.get("process_us", 0) / 1e3 / fed, 3),
+        "featurizer_publish_ms_per_chunk": round(feat.get("publish_us", 0) / 1e3 / fed, 3),
         "realtime_budget_ms_per_chunk": round(chunk / fs * 1e3, 3),
         "lossless": bool(stop)
         and feat.get("chunks_ok", 0) == stop.chunks
         and feat.get("gaps", 0) == 0,
-        "target_ratio": 1.0,
     }
-    return out

@@ -320,6 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
 #: Services runnable as ``afm NAME ...`` (each also as ``python -m services.MODULE``);
 #: their own parsers take the rest of the command line.
 SERVICES = {
+    "up": ("services.up", "the live pipeline on an embedded Zenoh network: fpga-sim -> featurizer"),
     "fpga-sim": ("services.fpga_sim", "the simulated FPGA: raw chunks, truth, control"),
     "featurizer": ("services.featurizer", "ring-buffer featurizer: periods and windows"),
 }

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -95,42 +93,37 @@ class Publisher:
 
 
 class Inbox:
-    """Payloads of a subscription, queued for one consumer thread (bounded).
+    """Samples of a subscription in Zenoh's own bounded FIFO channel, read by the caller.
 
-    When the queue is full the Zenoh receive thread waits, so back-pressure reaches a
-    BLOCK publisher instead of anything being dropped here.
+    No Python runs on Zenoh's receive thread (a Python callback there made the
+    featurizer 30-50 % slower: every sample took the GIL from the processing thread).
+    When the channel is full the receive thread waits, so back-pressure reaches a BLOCK
+    publisher instead of anything being dropped here.
     """
 
-    def __init__(self, maxsize: int) -> None:
-        self._q: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize)
-        self._closed = threading.Event()
+    #: idle polls back off to this (s): the worst latency added to a first sample
+    MAX_POLL = 0.001
+
+    def __init__(self, sub) -> None:
+        self._sub = sub
         self.received = 0
         self.via_shm = 0  # of those, how many came through shared memory
 
-    def _push(self, sample: zenoh.Sample) -> None:
-        if sample.payload.as_shm() is not None:
-            self.via_shm += 1
-        item = (str(sample.key_expr), sample.payload.to_bytes())
-        while not self._closed.is_set():
-            try:
-                self._q.put(item, timeout=0.1)
-                self.received += 1
-                return
-            except queue.Full:
-                continue
-
     def get(self, timeout: float) -> tuple[str, bytes] | None:
         """The next (key, payload), or None after ``timeout`` seconds."""
-        try:
-            return self._q.get(timeout=timeout)
-        except queue.Empty:
-            return None
-
-    def close(self) -> None:
-        self._closed.set()
-
-    def qsize(self) -> int:
-        return self._q.qsize()
+        deadline = time.monotonic() + timeout
+        pause = 0.00005
+        while True:
+            sample = self._sub.try_recv()
+            if sample is not None:
+                self.received += 1
+                if sample.payload.as_shm() is not None:
+                    self.via_shm += 1
+                return str(sample.key_expr), sample.payload.to_bytes()
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(pause)
+            pause = min(2 * pause, self.MAX_POLL)
 
 
 class Session:
@@ -139,7 +132,6 @@ class Session:
     def __init__(self, cfg: TransportConfig) -> None:
         self.config = cfg
         self._z = zenoh.open(zenoh_config(cfg))
-        self._inboxes: list[Inbox] = []
         self._declared: list = []
 
     def __enter__(self) -> Session:
@@ -185,11 +177,10 @@ class Session:
         self._declared.append(self._z.declare_subscriber(key, on_sample))
 
     def inbox(self, key: str, maxsize: int = 32) -> Inbox:
-        """Subscribe ``key`` into a bounded queue read by the caller's thread."""
-        box = Inbox(maxsize)
-        self._inboxes.append(box)
-        self._declared.append(self._z.declare_subscriber(key, box._push))
-        return box
+        """Subscribe ``key`` into a bounded channel read by the caller's thread."""
+        sub = self._z.declare_subscriber(key, zenoh.handlers.FifoChannel(maxsize))
+        self._declared.append(sub)
+        return Inbox(sub)
 
     def queryable(self, key: str, handler: Callable[[bytes], bytes]) -> None:
         """Answer queries on ``key`` with ``handler(query payload)``; an exception
@@ -215,8 +206,6 @@ class Session:
         return out
 
     def close(self) -> None:
-        for box in self._inboxes:
-            box.close()
         for obj in reversed(self._declared):
             try:
                 obj.undeclare()

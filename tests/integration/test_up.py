@@ -1,0 +1,60 @@
+"""afm up: the pipeline as child processes; status line; a killed child comes back."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from tests.integration.test_stream import free_endpoint
+
+
+def _port() -> str:
+    return free_endpoint().rsplit(":", 1)[1]
+
+
+def test_up_runs_the_pipeline_and_stops_cleanly() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "afm_core.cli", "up", "--port", _port(), "--duration", "8"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.strip().splitlines()
+    assert any("fpga_sim running" in line and "featurizer" in line for line in lines), lines
+    last = [line for line in lines if "featurizer" in line][-1]
+    assert "gaps 0" in last and "rejected 0" in last and "restarts 0" in last
+
+
+def test_a_killed_service_is_restarted_and_counted() -> None:
+    port = _port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "afm_core.cli", "up", "--port", port, "--duration", "15"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        pid = None
+        while time.monotonic() < deadline and pid is None:
+            found = subprocess.run(
+                ["pgrep", "-f", f"services.featurizer -e tcp/127.0.0.1:{port}"],
+                capture_output=True,
+                text=True,
+            ).stdout.split()
+            pid = int(found[0]) if found else None
+            time.sleep(0.2)
+        assert pid, "featurizer did not start"
+        time.sleep(3)
+        os.kill(pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "restarting" in err
+    assert "restarts 1" in out.strip().splitlines()[-1]
