@@ -149,7 +149,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             horizon=None,
         )
     over = {"model": model}
-    for name in ("epochs", "seed", "omega_step", "transient_periods"):
+    for name in ("epochs", "seed", "omega_step", "transient_periods", "target"):
         if getattr(args, name) is not None:
             over[name] = getattr(args, name)
     if args.y:
@@ -268,6 +268,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--y", type=float, action="append", help="drive amplitude, repeatable")
     tr.add_argument("--omega-step", type=float, help="frequency step of the sweeps")
     tr.add_argument("--transient-periods", type=int, help="periods recorded after each step")
+    tr.add_argument(
+        "--target",
+        choices=["raw", "residual"],
+        help="raw u and u-dot, or the residual after the fitted fundamental",
+    )
     tr.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     tr.set_defaults(func=_cmd_train)
     sc = sub.add_parser(

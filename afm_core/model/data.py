@@ -113,6 +113,23 @@ def from_sweep(
     )
 
 
+def fundamental(x: np.ndarray) -> np.ndarray:
+    """The mean plus the drive-frequency sine and cosine fitted to each window, per
+    channel: float32 like x [M, N, 2]. Windows start at drive phase 0 and span one period,
+    so the fit is three projections, and it repeats unchanged into the next period.
+
+    Subtracting it leaves the "warping" the paper talks about: the higher harmonics the
+    modes put there, which a loss on the raw signal lets a forecaster ignore.
+    """
+    n = x.shape[1]
+    theta = 2 * np.pi * np.arange(n) / n
+    c, s = np.cos(theta)[None, :, None], np.sin(theta)[None, :, None]
+    mean = x.mean(axis=1, keepdims=True)
+    a = 2 * (x * c).mean(axis=1, keepdims=True)
+    b = 2 * (x * s).mean(axis=1, keepdims=True)
+    return (mean + a * c + b * s).astype(np.float32)
+
+
 @dataclass(frozen=True)
 class Normalisation:
     """Per-channel scale (and offset of u) the model sees: (x - offset) / scale."""

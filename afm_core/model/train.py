@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from afm_core.model import export
-from afm_core.model.data import Normalisation, Windows, from_sweep
+from afm_core.model.data import Normalisation, Windows, from_sweep, fundamental
 from afm_core.model.qrnn import QRNN, QRNNConfig
 from afm_core.sim.params import preset
 from afm_core.sim.sweep import run_sweep, sweep_omegas
@@ -45,6 +45,9 @@ class TrainPreset:
     lr: float = 1e-3
     seed: int = 0
     holdout_every: int = 5
+    #: "raw": forecast u and u-dot; "residual": forecast what is left after the fitted
+    #: fundamental of the input window (MEASUREMENTS section 8: the lever that worked)
+    target: str = "raw"
 
 
 PRESETS = {
@@ -87,8 +90,19 @@ def build_data(p: TrainPreset, progress: Callable[[str, int], Callable[[int], No
     return w.subset(~held), w.subset(held)
 
 
-def _tensors(w: Windows, norm: Normalisation) -> tuple[torch.Tensor, torch.Tensor]:
-    return torch.from_numpy(norm.apply(w.x)), torch.from_numpy(norm.apply(w.y))
+def model_io(w: Windows, target: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(input, output, what to add back to a forecast) for the training target."""
+    if target == "raw":
+        return w.x, w.y, np.zeros_like(w.y)
+    if target == "residual":
+        fit = fundamental(w.x)
+        h = w.y.shape[1]
+        return w.x - fit, w.y - fit[:, :h], fit[:, :h]
+    raise ValueError(f"target must be raw or residual, got {target!r}")
+
+
+def _tensors(x: np.ndarray, y: np.ndarray, norm: Normalisation):
+    return torch.from_numpy(norm.apply(x)), torch.from_numpy(norm.apply(y))
 
 
 def persistence_nrmse(w: Windows) -> float:
@@ -100,11 +114,12 @@ def persistence_nrmse(w: Windows) -> float:
     return float(np.sqrt(np.mean(err**2)) / ptp)
 
 
-def model_nrmse(model: QRNN, w: Windows, norm: Normalisation) -> float:
-    x, _ = _tensors(w, norm)
+def model_nrmse(model: QRNN, w: Windows, norm: Normalisation, target: str = "raw") -> float:
+    xin, yout, back = model_io(w, target)
+    x, _ = _tensors(xin, yout, norm)
     with torch.no_grad():
         pred = torch.cat([model(x[i : i + 256])[0] for i in range(0, len(x), 256)]).numpy()
-    pred_u = pred[..., 0] * norm.scale[0] + norm.offset[0]
+    pred_u = pred[..., 0] * norm.scale[0] + norm.offset[0] + back[..., 0]
     err = w.y[..., 0] - pred_u
     ptp = np.ptp(w.x[..., 0], axis=1).mean()
     return float(np.sqrt(np.mean(err**2)) / ptp)
@@ -125,9 +140,10 @@ def train(
     torch.set_flush_denormal(True)
     t0 = time.perf_counter()
     tr, va = build_data(p, progress)
-    norm = Normalisation.fit(tr.x)
-    xt, yt = _tensors(tr, norm)
-    xv, yv = _tensors(va, norm)
+    xin, yout, _ = model_io(tr, p.target)
+    norm = Normalisation.fit(xin)
+    xt, yt = _tensors(xin, yout, norm)
+    xv, yv = _tensors(*model_io(va, p.target)[:2], norm)
     log(
         f"data: {len(tr)} training and {len(va)} validation windows "
         f"({time.perf_counter() - t0:.1f} s)"
@@ -161,7 +177,7 @@ def train(
     transient = va.subset(va.period >= 0)
     metrics = {
         "validation_mse_normalised": hist.val[-1],
-        "transient_nrmse": model_nrmse(model, transient, norm),
+        "transient_nrmse": model_nrmse(model, transient, norm, p.target),
         "transient_persistence_nrmse": persistence_nrmse(transient),
     }
     metrics["transient_skill_vs_persistence"] = 1 - (
@@ -173,6 +189,11 @@ def train(
         "points_per_period": p.model.points,
         "channels": ["u_nm", "udot_nm_per_s"],
         "normalisation": norm.to_dict(),
+        "target": p.target,
+        "input_transform": "subtract the window's fitted fundamental (mean + drive sine and "
+        "cosine) and add it back to the forecast"
+        if p.target == "residual"
+        else "none",
         "training": {
             "data": f"dataset1, y in {list(p.y_values)}, Omega 0.97..1.07 step "
             f"{p.omega_step}, forward and backward, {p.transient_periods} transient periods "

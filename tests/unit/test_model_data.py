@@ -53,3 +53,16 @@ def test_noise_through_the_featurizers_filter(sweep) -> None:
     norm = Normalisation.fit(noisy.x)
     z = norm.apply(noisy.x).reshape(-1, 2)
     assert abs(z[:, 0].mean()) < 1e-3 and z.std(axis=0) == pytest.approx([1, 1], rel=1e-3)
+
+
+def test_fundamental_fit_takes_exactly_the_drive_frequency_out() -> None:
+    from afm_core.model.data import fundamental
+
+    n = 300
+    th = 2 * np.pi * np.arange(n) / n
+    base = 2.0 + 3.0 * np.cos(th) - 1.5 * np.sin(th)
+    sixth = 0.1 * np.cos(6 * th + 0.4)
+    x = np.stack([base + sixth, 10 * (base + sixth)], axis=-1)[None].astype(np.float32)
+    fit = fundamental(x)
+    np.testing.assert_allclose(fit[0, :, 0], base, atol=1e-5)
+    np.testing.assert_allclose((x - fit)[0, :, 0], sixth, atol=1e-5)  # the warping is left
