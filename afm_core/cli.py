@@ -172,6 +172,14 @@ def _cmd_schemas(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_model(args: argparse.Namespace) -> int:
+    from afm_core.model.bench import bench_model
+
+    sizes = ("default",) if args.quick else ("default", "paper")
+    print(json.dumps(bench_model(sizes=sizes, threads=args.threads), indent=2))
+    return 0
+
+
 def _cmd_bench_stream(args: argparse.Namespace) -> int:
     from afm_core.bench import bench_stream
 
@@ -319,6 +327,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--chunk", type=int, default=262144, help="samples a chunk (default: %(default)s)"
     )
     bst.set_defaults(func=_cmd_bench_stream)
+    bm = bench_sub.add_parser(
+        "model",
+        help="QRNN windows/s for the default and paper sizes beside an LSTM and matmul GFLOP/s",
+        description="Windows/s and ms per window at batch 1 and 32 for the default and paper "
+        "QRNN (the shipped fo-pool choice and the scripted loop) and a same-size LSTM, with "
+        "the QRNN's GFLOP/s beside a matmul's, measured in the same run.",
+    )
+    bm.add_argument("--threads", type=int, default=2, help="torch threads (default: %(default)s)")
+    bm.add_argument("--quick", action="store_true", help="the default size only")
+    bm.set_defaults(func=_cmd_bench_model)
     return parser
 
 

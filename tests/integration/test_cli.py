@@ -99,3 +99,12 @@ def test_bench_sim_prints_json() -> None:
     result = json.loads(out.stdout)
     assert result["seconds"] > 0 and result["baseline"]["seconds"] > 0
     assert result["baseline"]["max_abs_u_difference"] < 1e-4
+
+
+def test_bench_model_prints_json_with_its_matmul_baseline() -> None:
+    out = afm("bench", "model", "--quick")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["matmul_gflops"] > 0
+    impls = {r["impl"] for r in result["results"]}
+    assert len(impls) == 3 and all(r["windows_per_s"] > 0 for r in result["results"])
