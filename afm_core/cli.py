@@ -278,8 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--transient-periods", type=int, help="periods recorded after each step")
     tr.add_argument(
         "--target",
-        choices=["raw", "residual"],
-        help="raw u and u-dot, or the residual after the fitted fundamental",
+        choices=["raw", "residual", "delta"],
+        help="raw u and u-dot, the residual after the fitted fundamental, or the change from "
+        "this period to the next",
     )
     tr.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     tr.set_defaults(func=_cmd_train)

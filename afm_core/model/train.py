@@ -46,7 +46,8 @@ class TrainPreset:
     seed: int = 0
     holdout_every: int = 5
     #: "raw": forecast u and u-dot; "residual": forecast what is left after the fitted
-    #: fundamental of the input window (MEASUREMENTS section 8: the lever that worked)
+    #: fundamental of the input window (MEASUREMENTS section 8: the lever that worked);
+    #: "delta": forecast the change from this period to the next
     target: str = "raw"
 
 
@@ -94,15 +95,17 @@ def model_io(w: Windows, target: str) -> tuple[np.ndarray, np.ndarray, np.ndarra
     """(input, output, what to add back to a forecast) for the training target."""
     if target == "raw":
         return w.x, w.y, np.zeros_like(w.y)
+    h = w.y.shape[1]
     if target == "residual":
         fit = fundamental(w.x)
-        h = w.y.shape[1]
         return w.x - fit, w.y - fit[:, :h], fit[:, :h]
-    raise ValueError(f"target must be raw or residual, got {target!r}")
+    if target == "delta":  # the change from this period to the next: persistence is 0
+        return w.x, w.y - w.x[:, :h], w.x[:, :h]
+    raise ValueError(f"target must be raw, residual or delta, got {target!r}")
 
 
-def _tensors(x: np.ndarray, y: np.ndarray, norm: Normalisation):
-    return torch.from_numpy(norm.apply(x)), torch.from_numpy(norm.apply(y))
+def _tensors(x: np.ndarray, y: np.ndarray, norm: Normalisation, out_norm: Normalisation):
+    return torch.from_numpy(norm.apply(x)), torch.from_numpy(out_norm.apply(y))
 
 
 def persistence_nrmse(w: Windows) -> float:
@@ -114,12 +117,14 @@ def persistence_nrmse(w: Windows) -> float:
     return float(np.sqrt(np.mean(err**2)) / ptp)
 
 
-def model_nrmse(model: QRNN, w: Windows, norm: Normalisation, target: str = "raw") -> float:
+def model_nrmse(
+    model: QRNN, w: Windows, norm: Normalisation, out_norm: Normalisation, target: str = "raw"
+) -> float:
     xin, yout, back = model_io(w, target)
-    x, _ = _tensors(xin, yout, norm)
+    x, _ = _tensors(xin, yout, norm, out_norm)
     with torch.no_grad():
         pred = torch.cat([model(x[i : i + 256])[0] for i in range(0, len(x), 256)]).numpy()
-    pred_u = pred[..., 0] * norm.scale[0] + norm.offset[0] + back[..., 0]
+    pred_u = pred[..., 0] * out_norm.scale[0] + out_norm.offset[0] + back[..., 0]
     err = w.y[..., 0] - pred_u
     ptp = np.ptp(w.x[..., 0], axis=1).mean()
     return float(np.sqrt(np.mean(err**2)) / ptp)
@@ -142,8 +147,9 @@ def train(
     tr, va = build_data(p, progress)
     xin, yout, _ = model_io(tr, p.target)
     norm = Normalisation.fit(xin)
-    xt, yt = _tensors(xin, yout, norm)
-    xv, yv = _tensors(*model_io(va, p.target)[:2], norm)
+    out_norm = Normalisation.fit(yout)  # targets on their own scale (a delta is small)
+    xt, yt = _tensors(xin, yout, norm, out_norm)
+    xv, yv = _tensors(*model_io(va, p.target)[:2], norm, out_norm)
     log(
         f"data: {len(tr)} training and {len(va)} validation windows "
         f"({time.perf_counter() - t0:.1f} s)"
@@ -177,7 +183,7 @@ def train(
     transient = va.subset(va.period >= 0)
     metrics = {
         "validation_mse_normalised": hist.val[-1],
-        "transient_nrmse": model_nrmse(model, transient, norm, p.target),
+        "transient_nrmse": model_nrmse(model, transient, norm, out_norm, p.target),
         "transient_persistence_nrmse": persistence_nrmse(transient),
     }
     metrics["transient_skill_vs_persistence"] = 1 - (
@@ -189,6 +195,7 @@ def train(
         "points_per_period": p.model.points,
         "channels": ["u_nm", "udot_nm_per_s"],
         "normalisation": norm.to_dict(),
+        "output_normalisation": out_norm.to_dict(),
         "target": p.target,
         "input_transform": "subtract the window's fitted fundamental (mean + drive sine and "
         "cosine) and add it back to the forecast"
@@ -215,6 +222,7 @@ def train(
             "config": p.model.to_dict(),
             "state_dict": model.state_dict(),
             "normalisation": norm.to_dict(),
+            "output_normalisation": out_norm.to_dict(),
         },
         out / "checkpoint.pt",
     )
