@@ -21,7 +21,7 @@ def software_version() -> str:
         return "0+unknown"
 
 
-def _progress(quiet: bool) -> Callable[[str, int], Callable[[int], None] | None]:
+def progress_bars(quiet: bool) -> Callable[[str, int], Callable[[int], None] | None]:
     """A factory of tqdm progress callbacks on stderr (silent with --quiet)."""
 
     def make(label: str, total: int) -> Callable[[int], None] | None:
@@ -96,7 +96,7 @@ def _cmd_sim_sweep(args: argparse.Namespace) -> int:
         args.direction,
         args.points,
         method=args.method,
-        progress=_progress(args.quiet)("sweep", n),
+        progress=progress_bars(args.quiet)("sweep", n),
         transient_periods=args.transient_periods,
     )
     seconds = time.perf_counter() - t
@@ -122,7 +122,7 @@ def _cmd_bench_sim(args: argparse.Namespace) -> int:
         points_per_period=args.points,
         params=sim_params(args),
         baseline=not args.no_baseline,
-        progress=_progress(args.quiet),
+        progress=progress_bars(args.quiet),
     )
     print(json.dumps(out, indent=2))
     return 0
@@ -157,7 +157,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     manifest = train(
         dataclasses.replace(p, **over),
         args.out,
-        progress=_progress(args.quiet),
+        progress=progress_bars(args.quiet),
         log=lambda line: print(line, file=sys.stderr),
     )
     print(json.dumps(manifest["metrics"], indent=2))

@@ -21,7 +21,6 @@ import json
 import logging
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Annotated, Literal
 
 import zenoh
@@ -77,20 +76,6 @@ class Publisher:
     def put(self, payload: bytes | bytearray | str) -> None:
         self._pub.put(payload)
 
-    @property
-    def matched(self) -> bool:
-        """Whether a subscriber currently matches this key."""
-        return bool(self._pub.matching_status.matching)
-
-    def wait_matched(self, timeout: float) -> bool:
-        """Wait until a subscriber matches (True) or ``timeout`` passes (False)."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.matched:
-                return True
-            time.sleep(0.01)
-        return self.matched
-
 
 class Inbox:
     """Samples of a subscription in Zenoh's own bounded FIFO channel, read by the caller.
@@ -143,10 +128,6 @@ class Session:
     @property
     def zid(self) -> str:
         return str(self._z.zid())
-
-    def peers(self) -> list[str]:
-        info = self._z.info
-        return [str(z) for z in (*info.peers_zid(), *info.routers_zid())]
 
     def publisher(self, key: str, reliable: bool = True) -> Publisher:
         """RELIABLE + BLOCK by default; ``reliable=False`` is best effort with DROP."""
@@ -217,11 +198,3 @@ class Session:
 
 class QueryError(RuntimeError):
     """A queryable answered with an error."""
-
-
-def read_config_file(path: str | Path) -> None:
-    """Fail early, with the file named, when a Zenoh config file cannot be parsed."""
-    try:
-        zenoh.Config.from_file(str(path))
-    except Exception as exc:
-        raise ValueError(f"zenoh config {path}: {exc}") from None

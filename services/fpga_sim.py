@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.config import ConfigError
-from afm_core.sim.fpga import AdcConfig, FpgaEmulator, SweepTable, build_table
+from afm_core.sim.fpga import AdcConfig, FpgaEmulator, SweepTable, build_table, plan_omegas
 from afm_core.sim.params import SimParams, preset
 from afm_core.transport import Session, TransportConfig
 from services._runner import (
@@ -76,31 +76,16 @@ class Pacer:
 
 
 def compute_table(settings: FpgaSimSettings, quiet: bool = False) -> SweepTable:
-    steps = len(_omegas(settings))
-    total = steps * (2 if settings.sweep.direction == "both" else 1)
-    bar = None
-    if not quiet:
-        from tqdm import tqdm
+    from afm_core.cli import progress_bars
 
-        bar = tqdm(total=total, desc="steady orbits", unit="step", file=sys.stderr)
-    try:
-        return build_table(
-            settings.sim,
-            settings.sweep,
-            settings.adc.orbit_points,
-            progress=bar.update if bar else None,
-        )
-    finally:
-        if bar:
-            bar.close()
-
-
-def _omegas(settings: FpgaSimSettings):
-    from afm_core.sim.sweep import sweep_omegas
-
-    f0 = settings.sim.f0_hz
     s = settings.sweep
-    return sweep_omegas(s.start_hz / f0, s.stop_hz / f0, s.step_hz / f0)
+    total = len(plan_omegas(settings.sim, s)) * (2 if s.direction == "both" else 1)
+    return build_table(
+        settings.sim,
+        s,
+        settings.adc.orbit_points,
+        progress=progress_bars(quiet)("steady orbits", total),
+    )
 
 
 class FpgaSim:

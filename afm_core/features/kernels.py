@@ -191,6 +191,9 @@ class Derivative:
         """u and du/dt at phases j/n of the period [b0, b1) of x: float32[2, n], in the
         units of x times ``scale`` (nm and nm/s for counts times nm per count).
 
+        The reference: it filters the whole period, then interpolates; :meth:`windows`
+        (what the featurizer runs) is tested against it.
+
         x must hold ``half + 1`` samples before b0 and after b1.
         """
         i0 = math.floor(b0) - 1

@@ -99,6 +99,12 @@ class SweepTable:
         return [Step(i, int(r.direction[i]), float(r.omega[i])) for i in range(r.n_steps)]
 
 
+def plan_omegas(params: SimParams, plan: m.SweepPlan) -> np.ndarray:
+    """The drive frequencies (Omega) of ``plan``, ascending, for these parameters' f0."""
+    f0 = params.f0_hz
+    return sweep_omegas(plan.start_hz / f0, plan.stop_hz / f0, plan.step_hz / f0)
+
+
 def build_table(
     params: SimParams,
     plan: m.SweepPlan,
@@ -107,8 +113,7 @@ def build_table(
     rule: ModeRule | None = None,
 ) -> SweepTable:
     """Compute the steady orbits of ``plan`` (the slow part of start-up)."""
-    f0 = params.f0_hz
-    omegas = sweep_omegas(plan.start_hz / f0, plan.stop_hz / f0, plan.step_hz / f0)
+    omegas = plan_omegas(params, plan)
     result = run_sweep(params, omegas, plan.direction, points, progress=progress)
     orbit = (result.u * result.nm_per_unit).astype(np.float32)
     return SweepTable(result, orbit, rule or ModeRule())

@@ -20,7 +20,7 @@ given directly.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -156,23 +156,6 @@ class SimParams(BaseModel):
     def nm_per_unit(self) -> float:
         return self.gap_nm
 
-    def drive_frequency_hz(self, omega: float) -> float:
-        return omega * self.f0_hz
-
-    def omega_of_hz(self, f_hz: float) -> float:
-        return f_hz / self.f0_hz
-
-    def summary(self) -> dict[str, float | bool | str]:
-        """The effective nondimensional constants, for logs and run-start messages."""
-        return {
-            "preset": self.preset,
-            "c_v": self.cv,
-            "c_d": self.cd,
-            "alpha0": self.alpha_0,
-            "y": self.y,
-            "tip_sample": self.tip_sample,
-        }
-
 
 def _preset(name: str, K: Triple, y_values: tuple[float, ...]) -> SimParams:
     return SimParams(preset=name, K=K, y=max(y_values), y_values=y_values)
@@ -184,8 +167,6 @@ PRESETS: dict[str, SimParams] = {
     "dataset1": _preset("dataset1", (1.0, 39.739, 294.0), (0.0024, 0.0026, 0.0031, 0.0041, 0.0063)),
     "dataset2": _preset("dataset2", (1.0, 37.739, 300.0), (0.0023, 0.0025, 0.003, 0.004, 0.0062)),
 }
-
-PresetName = Literal["dataset1", "dataset2"]
 
 
 def preset(name: str) -> SimParams:
