@@ -4,8 +4,8 @@ The featurizer publishes, per analysed period, u (nm) and u-dot (nm/s) at N driv
 phases starting at drive phase 0. The simulator gives the same quantities exactly:
 u = (q1 + q2 + q3) * gap_nm and u-dot = d/dtau(...) * gap_nm * omega0. Photodetector
 noise reaches the featurizer's windows through its Savitzky-Golay filter, so noise is
-added here with the standard deviations that filter gives for white noise of a given
-RMS (:func:`window_noise`), not as white noise on the window.
+made here the same way (:func:`featurizer_noise`: white noise at the sample rate through
+the featurizer's own filters), not as white noise on the window.
 
 A sequence per sweep step: the K transient periods recorded after the frequency step,
 then the steady orbit (which repeats exactly: forecasting it is trivial, the transients
@@ -61,6 +61,42 @@ def window_noise(noise_rms_nm: float, sample_rate_hz: float = 250e6) -> tuple[fl
     )
 
 
+def featurizer_noise(
+    shape: tuple[int, ...],
+    noise_rms_nm: float,
+    rng: np.random.Generator,
+    samples_per_period: float = 250e6 / 166e3,
+    sample_rate_hz: float = 250e6,
+    block: int = 2048,
+) -> np.ndarray:
+    """float32 (*shape, 2): the noise a featurizer window carries, made the way the
+    featurizer makes windows: white noise at the sample rate through its
+    Savitzky-Golay smoother and derivative, linearly interpolated at N drive phases
+    (shape[-1] = N). Not white on the window: the derivative's noise rises with
+    frequency (at the 6th harmonic it is 5x below a white noise of the same RMS, at the
+    17th 2.2x), and neighbouring points are correlated.
+    """
+    from scipy.signal import oaconvolve
+
+    from afm_core.features.kernels import Derivative
+
+    d = Derivative()
+    *lead, n = shape
+    m = int(np.prod(lead)) if lead else 1
+    length = int(np.ceil(samples_per_period)) + 2 * d.half + 4
+    pos = 1 + samples_per_period * np.arange(n) / n
+    i0 = np.floor(pos).astype(int)
+    frac = (pos - i0).astype(np.float32)
+    out = np.empty((m, n, 2), np.float32)
+    for a in range(0, m, block):
+        b = min(a + block, m)
+        w = rng.standard_normal((b - a, length)).astype(np.float32) * np.float32(noise_rms_nm)
+        for c, taps, gain in ((0, d._smooth, 1.0), (1, d._deriv, sample_rate_hz)):
+            y = oaconvolve(w, taps[None].astype(np.float32), mode="valid", axes=1) * gain
+            out[a:b, :, c] = y[:, i0] * (1 - frac) + y[:, i0 + 1] * frac
+    return out.reshape(*lead, n, 2)
+
+
 def channels(q: np.ndarray, qdot: np.ndarray, gap_nm: float, omega0: float) -> np.ndarray:
     """u (nm) and u-dot (nm/s) from modal coordinates [..., 3, N]: float32[..., N, 2]."""
     u = q.sum(axis=-2) * gap_nm
@@ -97,10 +133,8 @@ def from_sweep(
     x = x.reshape(S * P, n, 2).copy()
     y = y.reshape(S * P, horizon, 2).copy()
     if noise_rms_nm > 0:
-        su, sdu = window_noise(noise_rms_nm)
-        scale = np.array([su, sdu], dtype=np.float32)
-        x += rng.standard_normal(x.shape).astype(np.float32) * scale
-        y += rng.standard_normal(y.shape).astype(np.float32) * scale
+        x += featurizer_noise(x.shape[:-1], noise_rms_nm, rng)
+        y += featurizer_noise((*y.shape[:-2], n), noise_rms_nm, rng)[:, :horizon]
     ratio = np.stack([r.ratio(2), r.ratio(3)], axis=1)[step]
     return Windows(
         x=x,

@@ -9,7 +9,9 @@ loss: mean squared error of the next horizon points of both channels, normalised
 Writes to OUT: checkpoint.pt (weights, the config that rebuilds the model, the
 normalisation), model.ts + model.json (the TorchScript artifact and its manifest) and
 loss.png (the paper's Fig. 11). Forecast skill is reported against persistence (the
-next period predicted as a copy of this one).
+next period predicted as a copy of this one). The manifest also carries the mode flags:
+probes calibrated on training geometries (afm_core.model.evaluate.calibrate_model), each
+mode alerting by default from the source with the higher held-out F1.
 """
 
 from __future__ import annotations
@@ -48,12 +50,15 @@ class TrainPreset:
     #: "raw": forecast u and u-dot; "residual": forecast what is left after the fitted
     #: fundamental of the input window (MEASUREMENTS section 8: the lever that worked);
     #: "delta": forecast the change from this period to the next
-    target: str = "raw"
+    target: str = "residual"
+    #: fit the mode-flag probes (afm_core.model.flags) after training and store them
+    calibrate: bool = True
 
 
 PRESETS = {
-    # a CPU size: 3 x 64 units over 300 points a period
-    "default": TrainPreset("default", QRNNConfig(hidden=64, layers=3, points=300)),
+    # a CPU size: 3 x 64 units over 300 points a period (afm bench model: about 1600
+    # windows/s at batch 32 on 2 cores, 0.4 GFLOP a window)
+    "default": TrainPreset("default", QRNNConfig(hidden=64, layers=3, points=300), epochs=12),
     # the paper's size: 3 x 352 units over 1500 points (about 13 GFLOP a window: a GPU size)
     "paper": TrainPreset("paper", QRNNConfig(hidden=352, layers=3, points=1500), epochs=100),
 }
@@ -217,6 +222,14 @@ def train(
         "metrics": metrics,
         "history": {"train": hist.train, "validation": hist.val},
     }
+    if p.calibrate:
+        from afm_core.model.evaluate import cache_dir, calibrate_model
+        from afm_core.model.predictor import Predictor
+
+        model.eval()
+        manifest["flags"] = calibrate_model(
+            Predictor(model, manifest), cache_dir(), progress=progress, log=log, seed=p.seed
+        )
     torch.save(
         {
             "config": p.model.to_dict(),

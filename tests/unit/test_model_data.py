@@ -55,6 +55,26 @@ def test_noise_through_the_featurizers_filter(sweep) -> None:
     assert abs(z[:, 0].mean()) < 1e-3 and z.std(axis=0) == pytest.approx([1, 1], rel=1e-3)
 
 
+def test_window_noise_has_the_spectrum_of_the_featurizers_own_windows() -> None:
+    """The generator against the featurizer's reference path (Derivative.window_at) on
+    white noise: the same RMS at harmonics 6 and 17 of u and u-dot, where the noise of
+    u-dot is far below a white noise of the same RMS (what the generator is for)."""
+    from afm_core.features.kernels import Derivative
+    from afm_core.model.data import featurizer_noise
+    from afm_core.model.flags import harmonic_coefficients
+
+    rng = np.random.default_rng(4)
+    fs, spp, n, m = 250e6, 250e6 / 166e3, 300, 1500
+    gen = featurizer_noise((m, n), 1.0, rng, samples_per_period=spp)
+    d = Derivative()
+    white = rng.standard_normal(int((m + 2) * spp))
+    ref = np.stack([d.window_at(white, (i + 1) * spp, (i + 2) * spp, n, fs).T for i in range(m)])
+    rms = [np.sqrt(np.mean(np.abs(harmonic_coefficients(x)) ** 2, axis=0)) for x in (gen, ref)]
+    np.testing.assert_allclose(rms[0], rms[1], rtol=0.1)
+    flat = 2 / np.sqrt(n) * ref[..., 1].std()  # a white noise's RMS at any harmonic
+    assert rms[1][2] < flat / 4 and rms[1][3] < flat / 1.8
+
+
 def test_fundamental_fit_takes_exactly_the_drive_frequency_out() -> None:
     from afm_core.model.data import fundamental
 

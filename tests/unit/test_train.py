@@ -21,6 +21,7 @@ def test_toy_training_writes_a_loadable_artifact(tmp_path) -> None:
         omega_step=0.01,
         transient_periods=3,
         epochs=3,
+        calibrate=False,
     )
     manifest = train(p, tmp_path, log=lambda line: None)
     for name in ("checkpoint.pt", "model.ts", "model.json", "loss.png", "metrics.json"):
