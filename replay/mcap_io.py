@@ -1,0 +1,814 @@
+"""MCAP in and out: the only module that imports mcap.
+
+A recording is MCAP with one channel per key (topic = the Zenoh key, e.g.
+``afm/sim0/raw``) and one schema per message type:
+
+- JSON messages (run start/stop, truth, status): schema encoding ``jsonschema`` with
+  the model's JSON Schema, message encoding ``json``; Foxglove reads them as they are.
+- Binary frames (raw chunks, period scalars, period windows): schema encoding
+  ``afm.binary-frame`` (ours, not in the MCAP registry), whose data is the frame layout
+  in words followed by the header's JSON Schema; message encoding ``afm.binary-frame``.
+  ``afm_core.messages.decode`` reads them.
+- A payload that is not a message of ours is still recorded, bytes as received, on a
+  channel of its key with no schema (schema id 0, encoding ``application/octet-stream``).
+
+Every message keeps its bytes as received. log_time is the receive time (ns since the
+epoch), publish_time the message's own ``t_ns``, sequence its ``seq`` (mod 2^32).
+
+Why a writer of our own on mcap's record classes rather than ``mcap.writer.Writer``: the
+library's writer compresses every chunk the same way and copies each payload three
+times into its chunk buffer. Here raw chunks and everything else go to separate chunks
+with their own compression (raw uncompressed by default: zstd does 146 MB/s for a 1.23
+ratio on noisy int16, MEASUREMENTS.md §3; JSON zstd), and an uncompressed chunk is
+written with ``os.writev`` straight from the received payloads. Every chunk goes to the
+file descriptor as soon as it closes (no user-space buffer), so a SIGKILL loses at most
+the chunks still open: at most ``chunk_bytes`` or ``max_chunk_s`` of each kind.
+``recover`` salvages every complete record of a file without a footer.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fnmatch
+import json
+import os
+import struct
+import time
+import zlib
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import lz4.frame
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.reader import make_reader
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.stream_reader import StreamReader, breakup_chunk
+
+from afm_core import keys
+from afm_core import messages as m
+
+Compression = Literal["none", "lz4", "zstd"]
+COMPRESSIONS: tuple[str, ...] = ("none", "lz4", "zstd")
+MAGIC = b"\x89MCAP0\r\n"
+FRAME_ENCODING = "afm.binary-frame"
+JSON_ENCODING = "json"
+OPAQUE_ENCODING = "application/octet-stream"
+PROFILE = ""  # no MCAP well-known profile fits; the encodings above say what is inside
+
+FRAME_LAYOUT = """\
+afm.binary-frame: one ModeWatch message, bytes as published (afm_core/messages.py).
+
+offset 0   4 bytes   magic b"AFMB"
+offset 4   uint32 LE H, the length of the header
+offset 8   H bytes   header: the message model as UTF-8 JSON (JSON Schema below), with an
+                     "arrays" list of {name, dtype, shape, offset, nbytes}
+...        zero padding to a multiple of 8
+data       the arrays, little-endian, C order, each at data + offset (8-aligned)
+
+Decode: numpy.frombuffer(payload, dtype, count=nbytes // itemsize, offset=data + offset).
+"""
+
+_MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+_MSG_FIXED = 2 + 4 + 8 + 8
+_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
+_FRAME_HEAD = struct.Struct("<4sI")
+_IOV_MAX = 512
+
+
+# --- schemas ----------------------------------------------------------------------------
+
+
+def schema_for(name: str) -> tuple[str, bytes, str]:
+    """(schema encoding, schema data, message encoding) of a message type."""
+    cls = m.BY_SCHEMA[name]
+    js = json.dumps(cls.model_json_schema(), sort_keys=True)
+    if issubclass(cls, m.BinaryMessage):
+        text = f"{FRAME_LAYOUT}\nHeader JSON Schema ({name} v{cls.VERSION}):\n{js}\n"
+        return FRAME_ENCODING, text.encode(), FRAME_ENCODING
+    return "jsonschema", js.encode(), JSON_ENCODING
+
+
+@dataclass(frozen=True)
+class Peek:
+    """What the recorder reads of a payload: its type, sequence and publish time."""
+
+    schema: str
+    seq: int
+    t_ns: int
+    run_id: str
+
+
+def peek(payload: bytes | bytearray | memoryview) -> Peek | None:
+    """The header fields of a message of ours, without validating it (None if it is not
+    one). A few microseconds: no pydantic, no arrays."""
+    try:
+        if payload[:4] == m.MAGIC:
+            _, hlen = _FRAME_HEAD.unpack_from(payload, 0)
+            obj = json.loads(bytes(payload[8 : 8 + hlen]))
+        elif payload[:1] == b"{":
+            obj = json.loads(bytes(payload))
+        else:
+            return None
+        name = obj["schema_name"]
+        if name not in m.BY_SCHEMA:
+            return None
+        return Peek(name, int(obj["seq"]), int(obj["t_ns"]), str(obj.get("run_id", "")))
+    except (ValueError, KeyError, TypeError, struct.error):
+        return None
+
+
+def kind_of(topic: str) -> str:
+    """Which chunk stream a topic goes to: ``raw`` (the ADC stream) or ``other``."""
+    try:
+        return "raw" if keys.name_of(topic)[1] == keys.RAW else "other"
+    except ValueError:
+        return "other"
+
+
+# --- writing ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ChunkPolicy:
+    """How one kind of data is chunked and compressed."""
+
+    compression: Compression = "none"
+    chunk_bytes: int = 4 << 20  # a chunk closes when its records pass this size...
+    max_chunk_s: float = 1.0  # ...or when its first message is this old
+
+
+DEFAULT_POLICIES = {
+    "raw": ChunkPolicy("none", 4 << 20, 1.0),
+    "other": ChunkPolicy("zstd", 1 << 20, 1.0),
+}
+
+
+class _OpenChunk:
+    """Records of one chunk in memory (payloads referenced, not copied) until it closes."""
+
+    def __init__(self) -> None:
+        self.pieces: list = []
+        self.size = 0
+        self.crc = 0
+        self.start = 0
+        self.end = 0
+        self.messages = 0
+        self.opened_ns = 0
+        self.index: dict[int, list[tuple[int, int]]] = {}
+
+    def add(self, channel_id: int, log_time: int, publish_time: int, seq: int, data) -> None:
+        if self.messages == 0:
+            self.start = self.end = log_time
+            self.opened_ns = time.monotonic_ns()
+        self.start, self.end = min(self.start, log_time), max(self.end, log_time)
+        head = _MSG_HEAD.pack(
+            Opcode.MESSAGE,
+            _MSG_FIXED + len(data),
+            channel_id,
+            seq & 0xFFFFFFFF,
+            log_time,
+            publish_time,
+        )
+        self.index.setdefault(channel_id, []).append((log_time, self.size))
+        self.crc = zlib.crc32(data, zlib.crc32(head, self.crc))
+        self.pieces += (head, data)
+        self.size += len(head) + len(data)
+        self.messages += 1
+
+
+class McapFile:
+    """One MCAP file being written. Low level: ``register_schema``, ``register_channel``,
+    ``add_message``; high level: ``write(topic, payload, log_time_ns)``.
+
+    ``flushed_messages`` / ``flushed_bytes`` count what has reached the file (closed
+    chunks); messages in open chunks are ``pending_messages``.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        policies: dict[str, ChunkPolicy] | None = None,
+        library: str = "",
+        fsync_on_close: bool = True,
+    ) -> None:
+        self.path = Path(path)
+        self.policies = {**DEFAULT_POLICIES, **(policies or {})}
+        self.fsync_on_close = fsync_on_close
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.pos = 0
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self._schema_ids: dict[str, int] = {}
+        self._channel_ids: dict[tuple[str, str], int] = {}
+        self._chunks: dict[str, _OpenChunk] = {k: _OpenChunk() for k in self.policies}
+        self._kind_of_channel: dict[int, str] = {}
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._channel_counts: Counter[int] = Counter()
+        self.first_log_ns: int | None = None
+        self.last_log_ns = 0
+        self.messages = 0
+        self.flushed_messages = 0
+        self.chunk_count = 0
+        self.closed = False
+        from mcap import __version__
+
+        lib = f"{library} mcap-python/{__version__}".strip()
+        self._write_records(MAGIC, Header(profile=PROFILE, library=lib))
+
+    # -- plumbing
+    def _write(self, pieces: list) -> None:
+        for i in range(0, len(pieces), _IOV_MAX):
+            batch = pieces[i : i + _IOV_MAX]
+            want = sum(len(p) for p in batch)
+            done = os.writev(self._fd, batch)
+            if done != want:  # a short write (rare on files): finish it the plain way
+                rest = memoryview(b"".join(bytes(p) for p in batch))[done:]
+                while rest:
+                    rest = rest[os.write(self._fd, rest) :]
+            self.pos += want
+
+    def _write_records(self, *records) -> None:
+        rb = RecordBuilder()
+        prefix = b""
+        for r in records:
+            if isinstance(r, bytes):
+                prefix += r
+            else:
+                r.write(rb)
+        self._write([prefix + rb.end()])
+
+    @property
+    def flushed_bytes(self) -> int:
+        return self.pos
+
+    @property
+    def pending_messages(self) -> int:
+        return sum(c.messages for c in self._chunks.values())
+
+    # -- low level
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = len(self.schemas) + 1
+        self.schemas[sid] = Schema(id=sid, name=name, encoding=encoding, data=data)
+        self._write_records(self.schemas[sid])
+        return sid
+
+    def register_channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_id: int,
+        metadata: dict[str, str] | None = None,
+        kind: str | None = None,
+    ) -> int:
+        cid = len(self.channels) + 1
+        self.channels[cid] = Channel(
+            id=cid,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata=metadata or {},
+        )
+        self._kind_of_channel[cid] = kind or kind_of(topic)
+        self._write_records(self.channels[cid])
+        return cid
+
+    def add_message(
+        self, channel_id: int, log_time: int, publish_time: int, sequence: int, data
+    ) -> None:
+        kind = self._kind_of_channel[channel_id]
+        chunk = self._chunks[kind]
+        chunk.add(channel_id, log_time, publish_time, sequence, data)
+        self._channel_counts[channel_id] += 1
+        self.messages += 1
+        if self.first_log_ns is None:
+            self.first_log_ns = log_time
+        self.first_log_ns = min(self.first_log_ns, log_time)
+        self.last_log_ns = max(self.last_log_ns, log_time)
+        if chunk.size >= self.policies[kind].chunk_bytes:
+            self._close_chunk(kind)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        record = Metadata(name=name, metadata={k: str(v) for k, v in data.items()})
+        offset = self.pos
+        self._write_records(record)
+        self._metadata_indexes.append(
+            MetadataIndex(offset=offset, length=self.pos - offset, name=name)
+        )
+
+    # -- high level
+    def channel_for(self, topic: str, schema: str | None) -> int:
+        """The channel of (topic, message type), registered (with its schema) on first use."""
+        cid = self._channel_ids.get((topic, schema or ""))
+        if cid is not None:
+            return cid
+        if schema is None:
+            cid = self.register_channel(topic, OPAQUE_ENCODING, 0)
+        else:
+            sid = self._schema_ids.get(schema)
+            encoding, data, msg_encoding = schema_for(schema)
+            if sid is None:
+                sid = self._schema_ids[schema] = self.register_schema(schema, encoding, data)
+            cid = self.register_channel(topic, msg_encoding, sid)
+        self._channel_ids[(topic, schema or "")] = cid
+        return cid
+
+    def write(self, topic: str, payload, log_time_ns: int, info: Peek | None = None) -> None:
+        """Record ``payload`` (bytes as received) on ``topic``; ``info`` is its ``peek``
+        (computed here when not given). Unparseable payloads go to a schema-less channel."""
+        info = info if info is not None else peek(payload)
+        cid = self.channel_for(topic, info.schema if info else None)
+        pub, seq = (info.t_ns, info.seq) if info else (log_time_ns, 0)
+        self.add_message(cid, log_time_ns, pub, seq, payload)
+
+    def close_stale(self) -> None:
+        """Close every open chunk older than its policy's max_chunk_s (call when idle)."""
+        now = time.monotonic_ns()
+        for kind, chunk in self._chunks.items():
+            age = self.policies[kind].max_chunk_s * 1e9
+            if chunk.messages and now - chunk.opened_ns >= age:
+                self._close_chunk(kind)
+
+    def flush(self) -> None:
+        """Close every open chunk: everything added so far is in the file."""
+        for kind in self._chunks:
+            self._close_chunk(kind)
+
+    def _close_chunk(self, kind: str) -> None:
+        chunk = self._chunks[kind]
+        if chunk.messages == 0:
+            return
+        compression = self.policies[kind].compression
+        if compression == "none":
+            body, label = chunk.pieces, ""
+            body_len = chunk.size
+        else:
+            raw = b"".join(chunk.pieces)
+            data = zstandard.compress(raw) if compression == "zstd" else lz4.frame.compress(raw)
+            body, label, body_len = [data], compression, len(data)
+        comp = label.encode()
+        length = 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + body_len
+        head = _CHUNK_HEAD.pack(
+            Opcode.CHUNK, length, chunk.start, chunk.end, chunk.size, chunk.crc
+        ) + struct.pack(f"<I{len(comp)}sQ", len(comp), comp, body_len)
+        start = self.pos
+        self._write([head, *body])
+        index_start = self.pos
+        rb = RecordBuilder()
+        offsets = {}
+        for cid, entries in chunk.index.items():
+            offsets[cid] = index_start + rb.count
+            MessageIndex(channel_id=cid, records=entries).write(rb)
+        self._write([rb.end()])
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=chunk.start,
+                message_end_time=chunk.end,
+                chunk_start_offset=start,
+                chunk_length=index_start - start,
+                message_index_offsets=offsets,
+                message_index_length=self.pos - index_start,
+                compression=label,
+                compressed_size=body_len,
+                uncompressed_size=chunk.size,
+            )
+        )
+        self.flushed_messages += chunk.messages
+        self.chunk_count += 1
+        self._chunks[kind] = _OpenChunk()
+
+    def close(self) -> None:
+        """Close the open chunks, write the summary and footer, fsync, close the file."""
+        if self.closed:
+            return
+        self.flush()
+        self._write_records(DataEnd(data_section_crc=0))
+        summary_start = self.pos
+        sb = RecordBuilder()
+        groups = []
+
+        def group(opcode: int, records) -> None:
+            begin = sb.count
+            for r in records:
+                r.write(sb)
+            groups.append(SummaryOffset(opcode, summary_start + begin, sb.count - begin))
+
+        stats = Statistics(
+            attachment_count=0,
+            channel_count=len(self.channels),
+            channel_message_counts=dict(self._channel_counts),
+            chunk_count=self.chunk_count,
+            message_count=self.messages,
+            message_end_time=self.last_log_ns,
+            message_start_time=self.first_log_ns or 0,
+            metadata_count=len(self._metadata_indexes),
+            schema_count=len(self.schemas),
+        )
+        group(Opcode.SCHEMA, self.schemas.values())
+        group(Opcode.CHANNEL, self.channels.values())
+        group(Opcode.STATISTICS, [stats])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        offsets_start = summary_start + sb.count
+        for g in groups:
+            g.write(sb)
+        summary = sb.end()
+        crc = zlib.crc32(
+            struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offsets_start),
+            zlib.crc32(summary),
+        )
+        rb = RecordBuilder()
+        Footer(summary_start, offsets_start, crc).write(rb)
+        self._write([summary, rb.end(), MAGIC])
+        if self.fsync_on_close:
+            os.fsync(self._fd)
+        os.close(self._fd)
+        self.closed = True
+
+    def abandon(self) -> None:
+        """Close the descriptor without a footer (after a write error); ``recover`` it."""
+        if not self.closed:
+            self.closed = True
+            with contextlib.suppress(OSError):
+                os.close(self._fd)
+
+
+@dataclass(frozen=True)
+class RotationPolicy:
+    """When a recording starts its next file (0: never)."""
+
+    max_bytes: int = 0
+    max_seconds: float = 0.0
+
+
+class Recording:
+    """A directory of MCAP files ``<prefix>-<UTC time>-<nnn>.mcap``, rotated by size or
+    duration; every file opens with the ``modewatch`` metadata record given here."""
+
+    def __init__(
+        self,
+        directory: str | Path,
+        prefix: str,
+        metadata: dict[str, str],
+        policies: dict[str, ChunkPolicy] | None = None,
+        rotation: RotationPolicy = RotationPolicy(),
+        library: str = "",
+    ) -> None:
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.prefix, self.metadata = prefix, metadata
+        self.policies, self.rotation, self.library = policies, rotation, library
+        self.file: McapFile | None = None
+        self.paths: list[Path] = []
+        self._done_messages = 0
+        self._done_bytes = 0
+        self._opened = 0.0
+        self._extra_metadata: list[tuple[str, dict[str, str]]] = []
+
+    def _open(self) -> McapFile:
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        path = self.directory / f"{self.prefix}-{stamp}-{len(self.paths):03d}.mcap"
+        self.file = McapFile(path, self.policies, self.library)
+        self.file.add_metadata("modewatch", {**self.metadata, "file_index": str(len(self.paths))})
+        for name, data in self._extra_metadata:
+            self.file.add_metadata(name, data)
+        self.paths.append(path)
+        self._opened = time.monotonic()
+        return self.file
+
+    def write(self, topic: str, payload, log_time_ns: int, info: Peek | None = None) -> None:
+        f = self.file or self._open()
+        f.write(topic, payload, log_time_ns, info)
+        if self._due():
+            self.rotate()
+
+    def add_metadata(self, name: str, data: dict[str, str], every_file: bool = False) -> None:
+        """A metadata record in the current file (and, with ``every_file``, in each later
+        file too)."""
+        if every_file:
+            self._extra_metadata.append((name, data))
+        (self.file or self._open()).add_metadata(name, data)
+
+    def _due(self) -> bool:
+        f, r = self.file, self.rotation
+        if f is None:
+            return False
+        return bool(
+            (r.max_bytes and f.pos >= r.max_bytes)
+            or (r.max_seconds and time.monotonic() - self._opened >= r.max_seconds)
+        )
+
+    def idle(self) -> None:
+        """Called when nothing arrived for a while: close stale chunks, rotate if due."""
+        if self.file is not None:
+            self.file.close_stale()
+            if self._due():
+                self.rotate()
+
+    def rotate(self) -> None:
+        if self.file is not None:
+            self.file.close()
+            self._done_messages += self.file.flushed_messages
+            self._done_bytes += self.file.flushed_bytes
+            self.file = None
+
+    def abandon(self) -> int:
+        """Give the current file up after a write error; returns the messages it still held
+        in open chunks (lost). The file keeps what was flushed (``recover`` it)."""
+        if self.file is None:
+            return 0
+        lost = self.file.pending_messages
+        self._done_messages += self.file.flushed_messages
+        self._done_bytes += self.file.flushed_bytes
+        self.file.abandon()
+        self.file = None
+        return lost
+
+    def close(self) -> None:
+        self.rotate()
+
+    @property
+    def flushed_messages(self) -> int:
+        return self._done_messages + (self.file.flushed_messages if self.file else 0)
+
+    @property
+    def flushed_bytes(self) -> int:
+        return self._done_bytes + (self.file.flushed_bytes if self.file else 0)
+
+    @property
+    def pending_messages(self) -> int:
+        return self.file.pending_messages if self.file else 0
+
+
+# --- reading ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Record:
+    """One message read back: its channel's topic and schema, times, sequence, bytes."""
+
+    topic: str
+    schema: str
+    log_time: int
+    publish_time: int
+    sequence: int
+    data: bytes
+
+
+def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator[Record]:
+    """Every message of a finished file in log-time order (``topics``: fnmatch patterns
+    on the topic). A file without a footer raises McapError: ``recover`` it first."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = _summary(reader, path)
+        wanted = None
+        if topics:
+            wanted = [
+                c.topic
+                for c in summary.channels.values()
+                if any(fnmatch.fnmatchcase(c.topic, p) for p in topics)
+            ]
+        for schema, channel, msg in reader.iter_messages(topics=wanted, log_time_order=True):
+            yield Record(
+                channel.topic,
+                schema.name if schema else "",
+                msg.log_time,
+                msg.publish_time,
+                msg.sequence,
+                msg.data,
+            )
+
+
+def topics_of(path: str | Path, patterns: list[str] | None = None) -> list[str]:
+    """The topics of a finished file's channels (``patterns``: fnmatch), sorted."""
+    with open(path, "rb") as f:
+        summary = _summary(make_reader(f), path)
+    return sorted(
+        {
+            c.topic
+            for c in summary.channels.values()
+            if patterns is None or any(fnmatch.fnmatchcase(c.topic, p) for p in patterns)
+        }
+    )
+
+
+def _summary(reader, path):
+    try:
+        summary = reader.get_summary()
+    except McapError as exc:
+        raise McapError(f"{path}: no summary ({exc}); run 'afm mcap recover' on it") from None
+    if summary is None:
+        raise McapError(f"{path}: no summary; run 'afm mcap recover' on it")
+    return summary
+
+
+@dataclass
+class Scan:
+    """What a sequential read of a file found, up to its first incomplete record."""
+
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    metadata: list[Metadata] = field(default_factory=list)
+    header: Header | None = None
+    chunks: int = 0
+    chunk_compression: Counter[str] = field(default_factory=Counter)
+    complete: bool = False  # a footer was reached
+    good_bytes: int = 0  # end of the last complete record
+    file_bytes: int = 0
+    stopped: str = ""  # why the read ended early, if it did
+
+
+def scan(path: str | Path, scan_out: Scan) -> Iterator[Message]:
+    """Every message of every complete record in file order, fine with a crashed file
+    (no footer, a torn last chunk). Fills ``scan_out`` as it goes: schemas, channels,
+    metadata, and where and why it stopped."""
+    s = scan_out
+    s.file_bytes = os.path.getsize(path)
+    with open(path, "rb") as f:
+        reader = StreamReader(f, emit_chunks=True, record_size_limit=1 << 32)
+        records = reader.records
+        while True:
+            try:
+                r = next(records)
+                if isinstance(r, Chunk):
+                    body = breakup_chunk(r, validate_crc=True)
+                    if r.compression == "" and len(r.data) != r.uncompressed_size:
+                        raise McapError("chunk cut short")
+            except StopIteration:
+                return
+            except Exception as exc:  # whatever a torn tail raises ends the scan there
+                s.stopped = f"{type(exc).__name__}: {exc}"[:200] or type(exc).__name__
+                return
+            s.good_bytes = f.tell()
+            if isinstance(r, Chunk):
+                s.chunks += 1
+                s.chunk_compression[r.compression or "none"] += 1
+                for rec in body:
+                    if isinstance(rec, Message):
+                        yield rec
+                    elif isinstance(rec, Schema):
+                        s.schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
+                        s.channels[rec.id] = rec
+            elif isinstance(r, Message):
+                yield r
+            elif isinstance(r, Schema):
+                s.schemas[r.id] = r
+            elif isinstance(r, Channel):
+                s.channels[r.id] = r
+            elif isinstance(r, Metadata):
+                s.metadata.append(r)
+            elif isinstance(r, Header):
+                s.header = r
+            elif isinstance(r, DataEnd):
+                s.complete = True  # the summary that follows repeats what we have
+                return
+
+
+@dataclass(frozen=True)
+class RecoverReport:
+    messages: int
+    chunks_read: int
+    channels: int
+    metadata: int
+    complete_source: bool
+    salvaged_bytes: int
+    source_bytes: int
+    stopped: str
+
+
+def recover(
+    src: str | Path, dst: str | Path, policies: dict[str, ChunkPolicy] | None = None
+) -> RecoverReport:
+    """Write every message of every complete record of ``src`` (typically a recording
+    whose writer was killed: no footer, a torn last chunk) into a valid file ``dst``:
+    same topics, schemas, metadata, times and sequence numbers, bytes unchanged."""
+    s = Scan()
+    out = McapFile(dst, policies, library="modewatch-recover")
+    schema_map: dict[int, int] = {}
+    channel_map: dict[int, int] = {}
+    n = 0
+    meta_done = 0
+    for msg in scan(src, s):
+        for md in s.metadata[meta_done:]:
+            out.add_metadata(md.name, md.metadata)
+        meta_done = len(s.metadata)
+        cid = channel_map.get(msg.channel_id)
+        if cid is None:
+            ch = s.channels[msg.channel_id]
+            sid = 0
+            if ch.schema_id:
+                sid = schema_map.get(ch.schema_id, 0)
+                if not sid:
+                    sc = s.schemas[ch.schema_id]
+                    sid = schema_map[ch.schema_id] = out.register_schema(
+                        sc.name, sc.encoding, sc.data
+                    )
+            cid = channel_map[msg.channel_id] = out.register_channel(
+                ch.topic, ch.message_encoding, sid, ch.metadata
+            )
+        out.add_message(cid, msg.log_time, msg.publish_time, msg.sequence, msg.data)
+        n += 1
+    for md in s.metadata[meta_done:]:
+        out.add_metadata(md.name, md.metadata)
+    out.close()
+    return RecoverReport(
+        messages=n,
+        chunks_read=s.chunks,
+        channels=len(channel_map),
+        metadata=len(s.metadata),
+        complete_source=s.complete,
+        salvaged_bytes=s.good_bytes,
+        source_bytes=s.file_bytes,
+        stopped=s.stopped,
+    )
+
+
+def summarize(path: str | Path) -> dict:
+    """What ``afm inspect`` prints: topics with counts, rates and sequence gaps, duration,
+    metadata, and whether the file is complete (a crashed file is read up to its tear)."""
+    s = Scan()
+    per: dict[int, dict] = {}
+    t_first, t_last = None, 0
+    for msg in scan(path, s):
+        c = per.get(msg.channel_id)
+        if c is None:
+            c = per[msg.channel_id] = {
+                "messages": 0,
+                "bytes": 0,
+                "first_ns": msg.log_time,
+                "last_ns": msg.log_time,
+                "seq_first": msg.sequence,
+                "seq_last": msg.sequence,
+                "seq_gaps": 0,
+                "seq_missing": 0,
+                "seq_restarts": 0,
+                "seq_out_of_order": 0,
+            }
+        else:
+            step = msg.sequence - c["seq_last"]
+            if step > 1:
+                c["seq_gaps"] += 1
+                c["seq_missing"] += step - 1
+            elif step <= 0:
+                c["seq_restarts" if msg.sequence == 0 else "seq_out_of_order"] += 1
+            c["seq_last"] = msg.sequence
+        c["messages"] += 1
+        c["bytes"] += len(msg.data)
+        c["first_ns"] = min(c["first_ns"], msg.log_time)
+        c["last_ns"] = max(c["last_ns"], msg.log_time)
+        t_first = msg.log_time if t_first is None else min(t_first, msg.log_time)
+        t_last = max(t_last, msg.log_time)
+    duration = (t_last - t_first) / 1e9 if t_first is not None else 0.0
+    topics = []
+    for cid, c in sorted(per.items(), key=lambda kv: s.channels[kv[0]].topic):
+        ch = s.channels[cid]
+        span = (c.pop("last_ns") - c.pop("first_ns")) / 1e9
+        rate = (c["messages"] - 1) / span if span > 0 else 0.0
+        schema = s.schemas[ch.schema_id].name if ch.schema_id in s.schemas else ""
+        topics.append(
+            {
+                "topic": ch.topic,
+                "schema": schema,
+                "message_encoding": ch.message_encoding,
+                **c,
+                "rate_hz": round(rate, 3),
+                "mb_per_s": round(c["bytes"] / duration / 1e6, 3) if duration > 0 else 0.0,
+            }
+        )
+    return {
+        "file": str(path),
+        "bytes": s.file_bytes,
+        "complete": s.complete,
+        "readable_bytes": s.good_bytes,
+        "stopped": s.stopped,
+        "library": s.header.library if s.header else "",
+        "start_ns": t_first or 0,
+        "end_ns": t_last,
+        "duration_s": round(duration, 6),
+        "messages": sum(t["messages"] for t in topics),
+        "chunks": s.chunks,
+        "chunk_compression": dict(s.chunk_compression),
+        "topics": topics,
+        "metadata": {md.name: md.metadata for md in s.metadata},
+    }
