@@ -13,6 +13,7 @@ import time
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.features.node import FeaturizerConfig, FeaturizerNode
+from afm_core.model.shipped import default_points
 from afm_core.transport import Session, TransportConfig
 from services._runner import (
     StatusBeat,
@@ -91,8 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--points",
         type=int,
-        default=d.points_per_period,
-        help="points per window (default: %(default)s)",
+        default=default_points(),
+        help="points per window (default: the shipped model's, %(default)s)",
     )
     p.add_argument(
         "--thin",

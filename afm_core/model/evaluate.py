@@ -417,6 +417,58 @@ def default_sources(agg: dict, calibration: str = "geometries", tag: str = "nois
     return out
 
 
+def ablation(agg: dict, k: int) -> list[dict]:
+    """Each lever's held-out F1 and AUC (mean over (b) and (c), the conditions no
+    calibration saw) at 0.5 % and 2 % noise: the flag feature, the calibration data, and
+    one period against k."""
+    rows = []
+
+    def mean_over(tag: str, src: str, mode: str, what: str) -> float:
+        flags = agg["flags"].get(tag)
+        if flags is None:
+            return float("nan")
+        unseen = [c for c in flags if c != "d1_heldout"]
+        return float(np.nanmean([flags[c][mode][src][what]["mean"] for c in unseen]))
+
+    levers = [
+        ("feature", f"cal-geometries k1 source={s}", "k1", "geometries", s) for s in CARD_SOURCES
+    ]
+    levers += [
+        ("calibration", f"cal-{c} k1 source=qrnn", "k1", c, "qrnn")
+        for c in ("dataset1", "geometries")
+    ]
+    levers += [
+        ("periods", f"cal-geometries k{kk} source={s}", f"k{kk}", "geometries", s)
+        for kk in sorted({1, k})
+        for s in ("qrnn", "harmonic")
+    ]
+    for lever, setting, kk, cal, src in levers:
+        row = {"lever": lever, "setting": setting}
+        for pct in (0.5, 2.0):
+            tag = f"noise{pct:g}_{kk}_cal-{cal}"
+            for mode in ("2", "3"):
+                row[f"f1_m{mode}_noise{pct:g}"] = mean_over(tag, src, mode, "f1")
+                row[f"auc_m{mode}_noise{pct:g}"] = mean_over(tag, src, mode, "auc")
+        rows.append(row)
+    return rows
+
+
+def ablation_markdown(rows: list[dict]) -> str:
+    lines = [
+        "| lever | setting | mode 2 F1 (AUC), 0.5 % | mode 3 F1 (AUC), 0.5 % "
+        "| mode 2 F1 (AUC), 2 % | mode 3 F1 (AUC), 2 % |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        cells = [
+            f"{r[f'f1_m{m}_noise{p}']:.2f} ({r[f'auc_m{m}_noise{p}']:.2f})"
+            for p in ("0.5", "2")
+            for m in ("2", "3")
+        ]
+        lines.append(f"| {r['lever']} | {r['setting']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def card_markdown(c: dict) -> str:
     lines = [
         "| case | condition | mode | positives | all-positive F1 | QRNN probe F1 (AUC) "
@@ -675,12 +727,15 @@ def run_eval(
     result["card"] = card(agg, cfg.k_periods)
     result["card_dataset1_calibration"] = card(agg, cfg.k_periods, "dataset1")
     result["default_sources"] = default_sources(agg)
+    result["ablation"] = ablation(agg, cfg.k_periods)
     (out / "eval.json").write_text(json.dumps(result, indent=1, default=float) + "\n")
     (out / "card.md").write_text(
         "Calibration on several geometries, scored on conditions it never saw:\n\n"
         + card_markdown(result["card"])
         + "\n\nCalibration on dataset1 alone:\n\n"
         + card_markdown(result["card_dataset1_calibration"])
+        + "\n\nAblation (mean over (b) and (c)):\n\n"
+        + ablation_markdown(result["ablation"])
         + "\n"
     )
     first = preds[0]
@@ -705,6 +760,7 @@ def run_eval(
                 "flags_dataset1_calibration": result["card_dataset1_calibration"]["rows"],
                 "forecast": agg["forecast"],
                 "default_sources": result["default_sources"],
+                "ablation": result["ablation"],
             }
             flags = calibrate_model(Predictor(module, manifest), cache, log=log)
             flags["default_source"] = result["default_sources"]  # from every model's eval

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,9 +18,7 @@ import torch
 
 from afm_core.model import export
 from afm_core.model.data import Normalisation, fundamental
-
-#: where the shipped default model lives inside the package
-DEFAULT_MODEL = Path(__file__).with_name("default") / "model.ts"
+from afm_core.model.shipped import DEFAULT_MODEL
 
 
 class ModelMismatch(ValueError):  # noqa: N818 (a mismatch, not a bug)
