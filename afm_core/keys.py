@@ -8,6 +8,9 @@
 | control | JSON ControlRequest -> ControlReply (a queryable) | fpga_sim answers |
 | periods | binary PeriodScalars: every period of a chunk | featurizer |
 | windows | binary PeriodWindows: u and u-dot of every k-th period | featurizer |
+| pred | binary Forecast: the next period forecast after each analysed window | inference |
+| modes | JSON Modes: mode 2 and 3 flags of every analysed window, in batches | inference |
+| alerts | JSON Alert: a debounced onset or clear of mode 2 or 3 | inference |
 | status/<service> | JSON Status, every second | every service |
 """
 
@@ -23,6 +26,9 @@ RUN_STOP = "run/stop"
 CONTROL = "control"
 PERIODS = "periods"
 WINDOWS = "windows"
+PRED = "pred"
+MODES = "modes"
+ALERTS = "alerts"
 STATUS = "status"
 
 DEFAULT_INSTRUMENT = "sim0"

@@ -1,8 +1,8 @@
 """Every message ModeWatch sends: one pydantic model each, and the one codec.
 
-Low-rate messages (run start/stop, truth, status, control) are JSON: the model's JSON,
-readable by any JSON client. Bulk messages (raw chunks, per-period scalars, period
-windows) are *binary frames*:
+Low-rate messages (run start/stop, truth, status, control, modes, alerts) are JSON: the
+model's JSON, readable by any JSON client. Bulk messages (raw chunks, per-period scalars, period
+windows, forecasts) are *binary frames*:
 
     offset 0   4 bytes   magic b"AFMB"
     offset 4   uint32 LE H, the length of the header
@@ -195,6 +195,9 @@ class Status(Message):
     uptime_s: Annotated[float, _f("Seconds since the service started", ge=0)]
     counters: Annotated[dict[str, int], _f("Monotonic counts since start (rejections by reason)")]
     rates: Annotated[dict[str, float], _f("Rates over the last interval, per second")] = {}
+    gauges: Annotated[
+        dict[str, float], _f("Current values, not counts: latency percentiles, queue depth")
+    ] = {}
 
 
 class ControlRequest(BaseModel):
@@ -289,8 +292,130 @@ class PeriodWindows(BinaryMessage):
         }
 
 
-JSON_TYPES: tuple[type[Message], ...] = (RunStart, RunStop, Truth, Status)
-BINARY_TYPES: tuple[type[BinaryMessage], ...] = (RawChunk, PeriodScalars, PeriodWindows)
+# --- inference ------------------------------------------------------------------------
+
+
+class Forecast(BinaryMessage):
+    """The model's forecast of the period after each analysed window.
+
+    Arrays (W = n_windows): period_index int64 of the analysed window (the forecast is of
+    period period_index + 1), drive_frequency_hz float64, source_seq int64 (seq of the
+    windows message each came in), forecast float32 [W, 2, points_per_period]: u in nm
+    and u-dot in nm/s at drive phases 2 pi j / points_per_period, the layout of
+    PeriodWindows.windows.
+    """
+
+    SCHEMA: ClassVar[str] = "afm.Forecast"
+    ARRAYS: ClassVar[dict[str, str]] = {
+        "period_index": "<i8",
+        "drive_frequency_hz": "<f8",
+        "source_seq": "<i8",
+        "forecast": "<f4",
+    }
+
+    n_windows: Annotated[int, _f("Windows forecast in this message", ge=0)]
+    points_per_period: Annotated[int, _f("Points per forecast period", gt=0)]
+    channels: Annotated[list[str], _f("Channel names and units")] = ["u_nm", "udot_nm_per_s"]
+    method: Annotated[str, _f("How the whole next period was forecast")]
+    model: Annotated[str, _f("Which model forecast it (its manifest's preset and path)")]
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        w = self.n_windows
+        return {
+            "period_index": (w,),
+            "drive_frequency_hz": (w,),
+            "source_seq": (w,),
+            "forecast": (w, len(self.channels), self.points_per_period),
+        }
+
+
+class ModeFlags(BaseModel):
+    """One mode's flags for every window of a Modes message (lists: one entry a window)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    probability: Annotated[
+        dict[str, list[float]], _f("Calibrated probability that the mode is active, per source")
+    ]
+    active: Annotated[dict[str, list[bool]], _f("probability >= the source's threshold")]
+    threshold: Annotated[dict[str, float], _f("Each source's calibrated threshold")]
+    alert_source: Annotated[str, _f("The source alerts follow: a source, or 'both'")]
+    units: Annotated[list[int], _f("The last-layer units selected for this mode")]
+    activation: Annotated[
+        list[list[float]], _f("Mean |c_t| of those units over each window, [window][unit]")
+    ]
+
+
+class Modes(Message):
+    """Mode flags of a batch of analysed windows, with the model's health beside them.
+
+    Every list has one entry per window, in period order.
+    """
+
+    SCHEMA: ClassVar[str] = "afm.Modes"
+
+    n_windows: Annotated[int, _f("Windows in this message", ge=1)]
+    period_index: Annotated[list[int], _f("Period index of each window since run start")]
+    drive_frequency_hz: Annotated[list[float], _f("Drive frequency of each window's period, Hz")]
+    source_seq: Annotated[list[int], _f("seq of the windows message each window came in")]
+    source_t_ns: Annotated[list[int], _f("Publish time of that windows message, ns")]
+    raw_seq: Annotated[list[int], _f("seq of the raw chunk each window's period completed in")]
+    mode2: Annotated[ModeFlags, _f("Mode 2 (the 6:1 internal resonance)")]
+    mode3: Annotated[ModeFlags, _f("Mode 3 (the 17:1 internal resonance)")]
+    forecast_nrmse: Annotated[
+        list[float | None],
+        _f(
+            "RMSE of u between the previous forecast and this period, over this period's "
+            "peak-to-peak u (null: no earlier forecast in this run)"
+        ),
+    ]
+    forecast_lag_periods: Annotated[
+        list[int | None],
+        _f(
+            "Periods between the period that forecast was of and this one (0: the very "
+            "period; with thinned windows the orbit is assumed to repeat in between)"
+        ),
+    ]
+    rule: Annotated[str, _f("The mode-activity rule the flags were calibrated against")]
+    model: Annotated[str, _f("Which model analysed the windows")]
+
+
+class Alert(Message):
+    """A debounced change of a mode's state: onset or clear."""
+
+    SCHEMA: ClassVar[str] = "afm.Alert"
+
+    mode: Annotated[Literal[2, 3], _f("Which mode")]
+    transition: Annotated[Literal["onset", "clear"], _f("The mode became active, or inactive")]
+    cause: Annotated[
+        Literal["debounced", "run_change", "gap", "stopped"],
+        _f(
+            "debounced: windows agreed; run_change, gap, stopped: the state was reset (a "
+            "clear without evidence)"
+        ),
+    ]
+    drive_frequency_hz: Annotated[float, _f("Drive frequency where the change began, Hz")]
+    period_index: Annotated[int, _f("First period of the agreeing windows")]
+    confirmed_period_index: Annotated[int, _f("The period whose window confirmed the change")]
+    window_t_ns: Annotated[int, _f("Publish time of the confirming window's message, ns")]
+    probability: Annotated[
+        float, _f("The alert source's probability at confirmation (both: the weaker)")
+    ]
+    probabilities: Annotated[dict[str, float], _f("Every source's probability at confirmation")]
+    source: Annotated[str, _f("qrnn, qrnn_unit, harmonic, ptp, or both (qrnn and harmonic)")]
+    debounce_windows: Annotated[int, _f("Consecutive windows that must agree", ge=1)]
+    threshold_on: Annotated[dict[str, float], _f("Onset at probability >= this, per source")]
+    threshold_off: Annotated[dict[str, float], _f("Clear at probability < this, per source")]
+    rule: Annotated[str, _f("The mode-activity rule the flags were calibrated against")]
+
+
+JSON_TYPES: tuple[type[Message], ...] = (RunStart, RunStop, Truth, Status, Modes, Alert)
+BINARY_TYPES: tuple[type[BinaryMessage], ...] = (
+    RawChunk,
+    PeriodScalars,
+    PeriodWindows,
+    Forecast,
+)
 BY_SCHEMA: dict[str, type[Message]] = {t.SCHEMA: t for t in (*JSON_TYPES, *BINARY_TYPES)}
 
 

@@ -135,10 +135,12 @@ class StatusBeat:
         state: Callable[[], str],
         run_id: Callable[[], str] = lambda: "",
         interval: float = 1.0,
+        gauges: Callable[[], dict[str, float]] = dict,
     ) -> None:
         self._pub = session.publisher(keys.status(instrument, service))
         self._instrument, self._service = instrument, service
         self._counters, self._state, self._run_id = counters, state, run_id
+        self._gauges = gauges
         self._interval = interval
         self._t0 = time.monotonic()
         self._seq = 0
@@ -167,6 +169,7 @@ class StatusBeat:
             uptime_s=now - self._t0,
             counters=counts,
             rates=rates,
+            gauges=self._gauges(),
         )
         self._seq += 1
         self._pub.put(m.encode(msg))

@@ -1,15 +1,18 @@
 """``afm up``: the whole live pipeline on one machine, as child processes on one embedded
 Zenoh peer network on loopback (no router to install).
 
-It composes the graph (fpga_sim -> featurizer; inference and recorder join it as they
-are built), prints a one-line live status a second from the services' own status
+It composes the graph (fpga_sim -> featurizer -> inference; the recorder joins it when
+it is built), prints a one-line live status a second from the services' own status
 messages, restarts a child that dies (with backoff, counted and reported), and on Ctrl-C
-or SIGTERM stops every child and exits 0.
+or SIGTERM stops every child and exits 0. A child that keeps failing ends it with exit
+status 1: one that exits 2 (its configuration is wrong: restarting cannot help), or one
+restarted more than ``--max-restarts`` times within ``--restart-window`` seconds.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.resources
 import logging
 import subprocess
 import sys
@@ -24,6 +27,9 @@ from services._runner import Stopper, setup_logging
 
 log = logging.getLogger("afm.up")
 BACKOFF_S = (1.0, 2.0, 5.0, 10.0)
+#: a child's exit status that says its configuration is wrong (argparse's, and the
+#: services' own for a refused configuration): it is not restarted
+EXIT_CONFIG = 2
 
 
 @dataclass
@@ -35,21 +41,35 @@ class Child:
     proc: subprocess.Popen | None = None
     restarts: int = 0
     exits: list[int] = field(default_factory=list)
+    exit_times: list[float] = field(default_factory=list)
     next_start: float = 0.0
+    failed: str | None = None  # why it is given up on
 
     def start(self) -> None:
         self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL)
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
-    def poll(self, now: float) -> None:
-        """Restart the process if it has exited, after a backoff that grows with restarts."""
+    def poll(self, now: float, max_restarts: int = 5, window_s: float = 60.0) -> None:
+        """Restart the process if it has exited, after a backoff that grows with restarts;
+        give up (``failed``) on exit status 2 or too many exits within ``window_s``."""
+        if self.failed:
+            return
         if self.proc is None or self.proc.poll() is None:
             if self.proc is None and now >= self.next_start:
                 self.start()
             return
         code = self.proc.returncode
         self.exits.append(code)
+        self.exit_times.append(now)
         self.proc = None
+        recent = [t for t in self.exit_times if now - t <= window_s]
+        if code == EXIT_CONFIG:
+            self.failed = f"exited with {code}: its configuration is refused"
+        elif len(recent) > max_restarts:
+            self.failed = f"exited {len(recent)} times within {window_s:.0f} s"
+        if self.failed:
+            log.error("%s %s; giving up", self.name, self.failed)
+            return
         delay = BACKOFF_S[min(self.restarts, len(BACKOFF_S) - 1)]
         self.restarts += 1
         self.next_start = now + delay
@@ -92,7 +112,20 @@ def children(args: argparse.Namespace) -> list[Child]:
     if args.y is not None:
         fpga += ["--y", str(args.y)]
     feat = [sys.executable, "-m", "services.featurizer", "-e", ep, *common]
-    return [Child("fpga_sim", fpga), Child("featurizer", feat)]
+    kids = [Child("fpga_sim", fpga), Child("featurizer", feat)]
+    if args.model or (not args.no_inference and default_model_exists()):
+        inf = [sys.executable, "-m", "services.inference", "-e", ep, *common]
+        if args.model:
+            inf += ["--model", args.model]
+        kids.append(Child("inference", inf))
+    elif not args.no_inference:
+        log.warning("no shipped model in this installation: inference not started (--model)")
+    return kids
+
+
+def default_model_exists() -> bool:
+    """Whether the shipped model is installed (without importing torch to find out)."""
+    return importlib.resources.files("afm_core.model").joinpath("default", "model.ts").is_file()
 
 
 class StatusLine:
@@ -114,6 +147,7 @@ class StatusLine:
         with self.lock:
             f = self.latest.get("fpga_sim")
             z = self.latest.get("featurizer")
+            i = self.latest.get("inference")
         parts = []
         if f:
             msps = f.rates.get("samples_published", 0) / 1e6
@@ -125,6 +159,16 @@ class StatusLine:
                 f"{z.rates.get('windows_out', 0):6.0f} windows/s gaps {c.get('gaps', 0)} "
                 f"rejected {c.get('rejected', 0)}"
             )
+        if i:
+            c, g = i.counters, i.gauges
+            flags = " ".join(
+                f"m{mode} {'ON' if g.get(f'mode{mode}_active') else 'off'}" for mode in (2, 3)
+            )
+            parts.append(
+                f"inference {i.rates.get('windows_analysed', 0):6.0f} windows/s "
+                f"dropped {c.get('dropped', 0)} rejected {c.get('rejected', 0)} "
+                f"p99 {g.get('latency_p99_ms', 0):.1f} ms {flags}"
+            )
         restarts = sum(k.restarts for k in kids)
         parts.append(f"restarts {restarts}")
         return " | ".join(parts) if len(parts) > 1 else "waiting for the services..."
@@ -133,9 +177,14 @@ class StatusLine:
 def main(args: argparse.Namespace) -> int:
     stopper = Stopper()
     kids = children(args)
+    if args.record:  # first to start, last to stop: it records the others' whole lives
+        rec = ["-m", "services.recorder", "-e", f"tcp/127.0.0.1:{args.port}", "--out"]
+        common = ["-i", args.instrument, "--log-level", args.log_level]
+        kids.insert(0, Child("recorder", [sys.executable, *rec, args.record, *common]))
     for k in kids:
         k.start()
     status = StatusLine()
+    failed: list[Child] = []
     t0 = time.monotonic()
     ep = f"tcp/127.0.0.1:{args.port}"
     with Session(TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"])) as session:
@@ -145,11 +194,18 @@ def main(args: argparse.Namespace) -> int:
             if args.duration and now - t0 >= args.duration:
                 break
             for k in kids:
-                k.poll(now)
+                k.poll(now, args.max_restarts, args.restart_window)
+            failed = [k for k in kids if k.failed]
+            if failed:
+                break
             print(status.line(kids), file=sys.stderr if args.quiet else sys.stdout, flush=True)
             stopper.wait(1.0)
     codes = {k.name: k.stop() for k in reversed(kids)}
     log.info("stopped: %s", codes)
+    if failed:
+        for k in failed:
+            print(f"afm up: error: {k.name} {k.failed}; stopped everything", file=sys.stderr)
+        return 1
     bad = {n: c for n, c in codes.items() if c not in (0, None)}
     if bad:
         log.error("children exited badly on stop: %s", bad)
@@ -160,7 +216,8 @@ def main(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="afm up",
-        description="Run the live pipeline (fpga_sim -> featurizer) on an embedded Zenoh peer "
+        description="Run the live pipeline (fpga_sim -> featurizer -> inference) on an "
+        "embedded Zenoh peer "
         "network on loopback; one status line a second; Ctrl-C stops everything.",
     )
     p.add_argument(
@@ -173,11 +230,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="dataset1", help="simulator preset (default: %(default)s)")
     p.add_argument("--y", type=float, help="drive amplitude (default: the preset's)")
     p.add_argument("--pace", choices=["realtime", "max"], default="realtime")
+    p.add_argument("--record", metavar="DIR", help="also record every key to MCAP files in DIR")
     p.add_argument(
         "--duration",
         type=float,
         default=0.0,
         help="stop after this many seconds (default: run until Ctrl-C)",
+    )
+    p.add_argument("--model", metavar="PATH", help="inference model (default: the shipped one)")
+    p.add_argument("--no-inference", action="store_true", help="do not start inference")
+    p.add_argument(
+        "--max-restarts",
+        type=int,
+        default=5,
+        help="give up (exit 1) when a child exits more often than this within the restart "
+        "window (default: %(default)s)",
+    )
+    p.add_argument(
+        "--restart-window",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="seconds (default: %(default)s)",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="status lines to stderr")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])

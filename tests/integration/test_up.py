@@ -17,7 +17,7 @@ def _port() -> str:
 
 def test_up_runs_the_pipeline_and_stops_cleanly() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "afm_core.cli", "up", "--port", _port(), "--duration", "8"],
+        [sys.executable, "-m", "afm_core.cli", "up", "--port", _port(), "--duration", "12"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -32,7 +32,7 @@ def test_up_runs_the_pipeline_and_stops_cleanly() -> None:
 def test_a_killed_service_is_restarted_and_counted() -> None:
     port = _port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "afm_core.cli", "up", "--port", port, "--duration", "15"],
+        [sys.executable, "-m", "afm_core.cli", "up", "--port", port, "--duration", "20"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -58,3 +58,40 @@ def test_a_killed_service_is_restarted_and_counted() -> None:
     assert proc.returncode == 0, err
     assert "restarting" in err
     assert "restarts 1" in out.strip().splitlines()[-1]
+
+
+def test_a_child_that_keeps_crashing_is_given_up_on() -> None:
+    from services.up import Child
+
+    kid = Child("crash", [sys.executable, "-c", "raise SystemExit(1)"])
+    now = 0.0
+    while not kid.failed and now < 300:
+        kid.poll(now, max_restarts=2, window_s=60)
+        if kid.proc is not None:
+            kid.proc.wait()
+        now += 11  # past every backoff
+    assert kid.exits == [1, 1, 1] and kid.restarts == 2
+    assert "3 times within 60 s" in kid.failed
+
+
+def test_up_exits_1_when_a_child_refuses_its_configuration() -> None:
+    """inference exits 2 on a model it cannot load: not restarted, afm up stops, exit 1."""
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "afm_core.cli",
+            "up",
+            "--port",
+            _port(),
+            "--duration",
+            "100",
+            "--model",
+            "/nonexistent/model.ts",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 1, out.stderr
+    assert "inference exited with 2" in out.stderr and "cannot use the model" in out.stderr

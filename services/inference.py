@@ -1,0 +1,249 @@
+"""inference: period windows in; forecasts, mode flags and debounced alerts out.
+
+python -m services.inference --help     (or: afm inference --help)
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from collections import deque
+
+import torch
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.inference import DebounceConfig, InferenceConfig, InferenceNode
+from afm_core.transport import Session, TransportConfig
+from services._runner import (
+    StatusBeat,
+    Stopper,
+    add_transport_args,
+    setup_logging,
+    transport_config,
+)
+
+log = logging.getLogger("afm.inference")
+SERVICE = "inference"
+#: exit status when the stream's windows are not what the model reads
+EXIT_MISMATCH = 2
+
+
+class RejectLog:
+    """Logs the first few rejections of each reason, then every 1000th (all are counted)."""
+
+    def __init__(self, first: int = 5, every: int = 1000) -> None:
+        self.first, self.every = first, every
+        self.seen: dict[str, int] = {}
+
+    def __call__(self, reason: str, detail: str) -> None:
+        n = self.seen.get(reason, 0) + 1
+        self.seen[reason] = n
+        if n <= self.first or n % self.every == 0:
+            log.warning("rejected windows (%s, #%d): %s", reason, n, detail)
+
+
+class Receiver:
+    """Windows payloads as they arrive, taken from Zenoh's thread at once into a deque
+    (so the featurizer never waits on us: overload is the node's queue to handle, by
+    dropping its oldest windows), and a wake-up for the loop."""
+
+    def __init__(self, cap: int = 65536) -> None:
+        self._q: deque[tuple[bytes, int]] = deque()
+        self._cap = cap
+        self.overflow = 0
+        self.event = threading.Event()
+
+    def on_sample(self, key: str, payload: bytes) -> None:
+        if len(self._q) >= self._cap:  # far beyond the node's queue: the oldest go
+            self._q.popleft()
+            self.overflow += 1
+        self._q.append((payload, time.time_ns()))
+        self.event.set()
+
+    def drain(self) -> list[tuple[bytes, int]]:
+        self.event.clear()
+        out = []
+        while self._q:
+            out.append(self._q.popleft())
+        return out
+
+
+def serve(
+    node: InferenceNode,
+    session: Session,
+    instrument: str,
+    stopper: Stopper,
+    slow_ms: float = 0.0,
+) -> int:
+    pubs = {
+        name: session.publisher(keys.key(instrument, name))
+        for name in (keys.PRED, keys.MODES, keys.ALERTS)
+    }
+    rx = Receiver()
+    session.subscribe(keys.key(instrument, keys.WINDOWS), rx.on_sample)
+
+    def publish(outputs) -> None:
+        for name, msg, arrays in outputs:
+            pubs[name].put(m.encode(msg, arrays or None))
+            if name == keys.ALERTS:
+                log.info(
+                    "mode %d %s at %.0f Hz (%s)",
+                    msg.mode,
+                    msg.transition,
+                    msg.drive_frequency_hz,
+                    msg.cause,
+                )
+
+    while not stopper.stopped:
+        wait = node.wait_s(time.time_ns())
+        rx.event.wait(0.2 if wait is None else min(wait, 0.2))
+        for payload, t_ns in rx.drain():
+            publish(node.ingest(payload, t_ns))
+        node.counters["receiver_overflow"] = rx.overflow
+        if node.mismatch and node.counters["windows_analysed"] == 0:
+            log.error("refusing the stream: %s", node.mismatch)
+            print(f"inference: error: {node.mismatch}", file=sys.stderr)
+            return EXIT_MISMATCH
+        if node.due(time.time_ns()):
+            t0 = time.perf_counter()
+            batch = node.analyse()
+            if slow_ms:
+                time.sleep(slow_ms / 1e3)  # fault injection: a model this much slower
+            t1 = time.perf_counter()
+            if batch is not None:
+                publish(node.emit(batch, time.time_ns()))
+            node.counters["model_us"] += int(1e6 * (t1 - t0))
+            node.counters["publish_us"] += int(1e6 * (time.perf_counter() - t1))
+    publish(node.close(time.time_ns()))
+    return 0
+
+
+def main(
+    config: InferenceConfig,
+    instrument: str,
+    transport: TransportConfig,
+    slow_ms: float = 0.0,
+    threads: int = 1,
+) -> int:
+    stopper = Stopper()
+    torch.set_num_threads(threads)
+    try:
+        node = InferenceNode(config, on_reject=RejectLog())
+    except (OSError, ValueError, RuntimeError) as exc:
+        print(f"inference: error: cannot use the model: {exc}", file=sys.stderr)
+        return 2
+    log.info("model ready: %s", node.describe())
+    with Session(transport) as session:
+        beat = StatusBeat(
+            session,
+            instrument,
+            SERVICE,
+            lambda: node.counters,
+            lambda: "running",
+            lambda: node.run_id,
+            gauges=node.gauges,
+        ).start()
+        try:
+            return serve(node, session, instrument, stopper, slow_ms)
+        finally:
+            beat.stop()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = InferenceConfig()
+    p = argparse.ArgumentParser(
+        prog="afm inference",
+        description="QRNN inference on the featurizer's windows: per micro-batch the mode 2 "
+        "and 3 flags of every window (Modes), the forecast of the next period (Forecast) "
+        "and debounced onset/clear alerts (Alert).",
+    )
+    p.add_argument("--model", metavar="PATH", help="model.ts (default: the shipped model)")
+    p.add_argument(
+        "--batch", type=int, default=d.batch, help="most windows a call (default: %(default)s)"
+    )
+    p.add_argument(
+        "--batch-ms",
+        type=float,
+        default=d.batch_ms,
+        help="a partial batch goes when its oldest window waited this (default: %(default)s)",
+    )
+    p.add_argument(
+        "--queue",
+        type=int,
+        default=d.queue,
+        help="windows waiting at most; the oldest beyond are dropped (default: %(default)s)",
+    )
+    p.add_argument(
+        "--forecast-every",
+        type=int,
+        default=d.forecast_every,
+        metavar="K",
+        help="forecast the next period of every K-th window, 0: none (default: %(default)s)",
+    )
+    p.add_argument(
+        "--debounce",
+        type=int,
+        default=d.debounce.windows,
+        metavar="K",
+        help="windows that must agree to change a mode's state (default: %(default)s)",
+    )
+    p.add_argument("--threshold-on", type=float, help="onset probability (default: the probe's)")
+    p.add_argument(
+        "--threshold-off", type=float, help="clear probability (default: on - hysteresis)"
+    )
+    p.add_argument(
+        "--hysteresis",
+        type=float,
+        default=d.debounce.hysteresis,
+        help="clear threshold below the onset one, if not given (default: %(default)s)",
+    )
+    for mode in (2, 3):
+        p.add_argument(
+            f"--source-mode{mode}",
+            choices=["qrnn", "qrnn_unit", "harmonic", "ptp", "both"],
+            help=f"what mode {mode}'s alerts follow; both = qrnn and harmonic agree "
+            "(default: the model's choice)",
+        )
+    p.add_argument(
+        "--slow-ms",
+        type=float,
+        default=0.0,
+        help="fault injection: sleep this long per batch (overload tests)",
+    )
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
+    add_transport_args(p)
+    return p
+
+
+def cli(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        config = InferenceConfig(
+            model_path=args.model,
+            batch=args.batch,
+            batch_ms=args.batch_ms,
+            queue=args.queue,
+            forecast_every=args.forecast_every,
+            debounce=DebounceConfig(
+                windows=args.debounce,
+                threshold_on=args.threshold_on,
+                threshold_off=args.threshold_off,
+                hysteresis=args.hysteresis,
+            ),
+            source_mode2=args.source_mode2,
+            source_mode3=args.source_mode3,
+        )
+        transport = transport_config(args)
+    except ValueError as exc:
+        print(f"inference: error: {exc}", file=sys.stderr)
+        return 2
+    return main(config, args.instrument, transport, args.slow_ms, args.threads)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,212 @@
+"""fpga_sim -> featurizer -> inference -> afm alerts, as processes over Zenoh on loopback."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.bench import stream_commands
+from afm_core.model.predictor import DEFAULT_MODEL
+from tests.integration.test_stream import Listener, free_endpoint, start, stop
+from tests.unit.test_inference import build_tiny_model
+
+# dataset1, y = 0.0063, forward from below the tapping branch (0.990) past its end: mode 2
+# (RMS(q2)/RMS(q1) >= 1e-2) from Omega 1.018 to 1.054, inactive from 1.056 on. Steps of
+# 332 Hz (Omega 0.002), 0.5 ms each (83 periods; 8 windows at --thin 10).
+STEP_HZ = 332.0
+SWEEP = [
+    "--start-hz", "164340", "--stop-hz", "176300", "--step-hz", str(STEP_HZ),
+    "--dwell", "0.0005", "--direction", "forward",
+]  # fmt: skip
+
+
+def inference_cmd(endpoint: str, *extra: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "services.inference",
+        "-e",
+        endpoint,
+        "--log-level",
+        "WARNING",
+        *extra,
+    ]
+
+
+def alerts_cmd(endpoint: str) -> list[str]:
+    return [sys.executable, "-m", "services.alerts", "-e", endpoint, "--log-level", "ERROR"]
+
+
+class Chain:
+    """The four processes and a listener (truth, status, modes)."""
+
+    def __init__(self, inference_args: list[str], thin: int = 10, sweep=SWEEP) -> None:
+        self.ep = ep = free_endpoint()
+        cmds = stream_commands(ep, sweep, 131072)
+        self.procs = {
+            "fpga_sim": start(cmds["fpga_sim"]),
+            "featurizer": start([*cmds["featurizer"], "--thin", str(thin)]),
+            "inference": start(inference_cmd(ep, *inference_args)),
+            "alerts": start(alerts_cmd(ep)),
+        }
+        self.listener = Listener(ep)
+        self.truth: list[m.Truth] = []
+        self.modes: list[m.Modes] = []
+        for name in (keys.TRUTH, keys.MODES):
+            self.listener.session.subscribe(keys.key("sim0", name), self._on)
+
+    def _on(self, key: str, payload: bytes) -> None:
+        msg = m.decode(payload).msg
+        with self.listener.lock:
+            (self.truth if isinstance(msg, m.Truth) else self.modes).append(msg)
+
+    def ready(self, timeout: float = 90) -> bool:
+        services = {"fpga_sim", "featurizer", "inference"}
+        return self.listener.wait_for(lambda s: services <= set(s.statuses), timeout)
+
+    def close(self) -> None:
+        self.listener.close()
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.kill()
+
+
+@pytest.fixture(scope="module")
+def small_model(tmp_path_factory):
+    """A 2 x 16 untrained model with synthetic flags at 300 points: the mechanics only."""
+    path = tmp_path_factory.mktemp("model") / "model.ts"
+    build_tiny_model(path)
+    return path
+
+
+@pytest.fixture
+def chain(request):
+    c = Chain(*getattr(request, "param", ([],)))
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+def _transitions(truth: list[m.Truth]) -> tuple[float, float]:
+    """Drive frequencies of the first step with mode 2 active and the first after it without."""
+    steps = sorted(truth, key=lambda t: t.step)
+    on = next(i for i, t in enumerate(steps) if t.mode2_active)
+    off = next(i for i in range(on, len(steps)) if not steps[i].mode2_active)
+    return steps[on].drive_frequency_hz, steps[off].drive_frequency_hz
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="the shipped model is not in the tree")
+@pytest.mark.parametrize("chain", [(["--source-mode2", "harmonic"],)], indirect=True)
+def test_mode2_alerts_match_the_truth_across_the_onset(chain) -> None:
+    """The shipped model's mode-2 onset and clear lie within two sweep steps of the truth."""
+    assert chain.ready(), "services did not come up"
+    assert chain.listener.control(command="start").ok
+    assert chain.listener.stopped.wait(60)
+    # every window the featurizer published has been analysed
+    assert chain.listener.wait_for(
+        lambda s: (
+            s.statuses["inference"].counters.get("windows_analysed", 0)
+            >= s.statuses["featurizer"].counters.get("windows_out", 1)
+            > 0
+        ),
+        30,
+    )
+    assert stop(chain.procs["inference"]) == 0  # SIGTERM: exits 0 (clearing nothing active)
+    chain.procs["alerts"].terminate()
+    out, _ = chain.procs["alerts"].communicate(timeout=20)
+    assert chain.procs["alerts"].returncode == 0
+    alerts = [m.Alert.model_validate_json(line) for line in out.splitlines() if line]
+    mode2 = [a for a in alerts if a.mode == 2]
+    assert [a.transition for a in mode2] == ["onset", "clear"], out
+    on_hz, off_hz = _transitions(chain.truth)
+    assert abs(mode2[0].drive_frequency_hz - on_hz) <= 2 * STEP_HZ + 1, (mode2[0], on_hz)
+    assert abs(mode2[1].drive_frequency_hz - off_hz) <= 2 * STEP_HZ + 1, (mode2[1], off_hz)
+    assert all(a.cause == "debounced" and a.source == "harmonic" for a in mode2)
+    status = chain.listener.statuses["inference"]
+    assert status.counters.get("rejected", 0) == 0 and status.counters.get("dropped", 0) == 0
+    assert status.gauges["latency_p99_ms"] > 0
+    # the flag stream: every analysed window once, in order
+    index = np.concatenate([mo.period_index for mo in chain.modes])
+    assert np.all(np.diff(index) > 0) and index.size == status.counters["windows_analysed"]
+    for name in ("featurizer", "fpga_sim"):
+        assert stop(chain.procs[name]) == 0
+
+
+def test_a_stream_of_other_windows_is_refused_with_a_clear_message(small_model) -> None:
+    """The featurizer cuts 200 points a period; the model reads 300: exit 2, saying so."""
+    ep = free_endpoint()
+    cmds = stream_commands(
+        ep, ["--start-hz", "166000", "--stop-hz", "166500", "--dwell", "0.002"], 131072
+    )
+    procs = [start(cmds["fpga_sim"]), start([*cmds["featurizer"], "--points", "200"])]
+    inf = start(inference_cmd(ep, "--model", str(small_model)))
+    listener = Listener(ep)
+    try:
+        assert listener.wait_for(
+            lambda s: {"fpga_sim", "featurizer", "inference"} <= set(s.statuses), 90
+        )
+        assert listener.control(command="start").ok
+        _, err = inf.communicate(timeout=60)
+        assert inf.returncode == 2
+        assert "the model reads 300 points" in err and "carries 200" in err, err
+    finally:
+        listener.close()
+        for p in (*procs, inf):
+            if p.poll() is None:
+                p.kill()
+
+
+def test_overload_drops_the_oldest_windows_and_keeps_latency_bounded(small_model) -> None:
+    """A model 30 ms a batch slower behind a stream of windows at pace max (thin 10): the
+    queue of 64 drops the oldest, and latency stays bounded by the queue (64 windows at
+    batch 16: 4 batches), not by the backlog."""
+    c = Chain(["--model", str(small_model), "--queue", "64", "--batch", "16", "--slow-ms", "30"])
+    try:
+        assert c.ready()
+        assert c.listener.control(command="start").ok
+        assert c.listener.stopped.wait(60)
+
+        def drained(s) -> bool:
+            got = s.statuses["inference"].counters
+            published = s.statuses["featurizer"].counters.get("windows_out", 0)
+            done = got.get("windows_analysed", 0) + got.get("dropped", 0)
+            return published > 0 and got.get("windows_in", 0) >= published == done
+
+        assert c.listener.wait_for(drained, 30)
+        st = c.listener.statuses["inference"]
+        counters = st.counters
+        assert counters["dropped"] > 0
+        assert counters["windows_analysed"] + counters["dropped"] == counters["windows_in"]
+        # a window waits behind at most queue / batch batches (and its own): without the
+        # drops, the last would have waited for the whole backlog
+        per_batch_ms = counters["model_us"] / 1e3 / counters["batches"]
+        assert per_batch_ms >= 30
+        bound = (64 / 16 + 1) * per_batch_ms + 100
+        backlog = counters["windows_in"] / 16 * per_batch_ms
+        assert st.gauges["latency_p99_ms"] < bound < backlog, (st.gauges, bound, backlog)
+        assert stop(c.procs["inference"]) == 0
+    finally:
+        c.close()
+
+
+def test_afm_alerts_prints_the_instrument_state() -> None:
+    ep = free_endpoint()
+    cmds = stream_commands(ep, SWEEP, 131072)
+    fpga = start(cmds["fpga_sim"])
+    try:
+        listener = Listener(ep)
+        assert listener.wait_for(lambda s: "fpga_sim" in s.statuses, 60)
+        listener.close()
+        proc = start([*alerts_cmd(ep), "--state"])
+        line = proc.stdout.readline()
+        assert json.loads(line)["state"] == "idle"
+        assert stop(proc) == 0
+    finally:
+        fpga.kill()
