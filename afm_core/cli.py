@@ -180,6 +180,31 @@ def _cmd_bench_model(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_record(args: argparse.Namespace) -> int:
+    from replay.bench import bench_record
+
+    out = bench_record(seconds=args.seconds, chunk=args.chunk, directory=args.dir)
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from replay.mcap_io import summarize
+
+    print(json.dumps(summarize(args.file), indent=2))
+    return 0
+
+
+def _cmd_mcap_recover(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from replay.mcap_io import recover
+
+    out = args.out or args.file.removesuffix(".mcap") + ".recovered.mcap"
+    print(json.dumps({"out": out, **dataclasses.asdict(recover(args.file, out))}, indent=2))
+    return 0
+
+
 def _cmd_bench_stream(args: argparse.Namespace) -> int:
     from afm_core.bench import bench_stream
 
@@ -338,6 +363,34 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--threads", type=int, default=2, help="torch threads (default: %(default)s)")
     bm.add_argument("--quick", action="store_true", help="the default size only")
     bm.set_defaults(func=_cmd_bench_model)
+    br = bench_sub.add_parser(
+        "record",
+        help="recorder MB/s for a 250 MS/s raw stream beside the disk's own write rate",
+        description="A recorder process records --seconds of 250 MS/s raw chunks published "
+        "over Zenoh (500 MB/s); its rate to a fsynced file and its loss, beside the disk's "
+        "sequential write+fsync rate and the MCAP writer alone, in the same folder and run.",
+    )
+    br.add_argument("--seconds", type=float, default=4.0, help="stream length (default: 4)")
+    br.add_argument("--chunk", type=int, default=262144, help="samples a chunk")
+    br.add_argument("--dir", help="folder to test (default: the system's temporary folder)")
+    br.set_defaults(func=_cmd_bench_record)
+    ins = sub.add_parser(
+        "inspect",
+        help="an MCAP recording's topics, counts, rates, duration, sequence gaps, metadata",
+        description="Reads every record (a crashed file up to its tear) and prints JSON.",
+    )
+    ins.add_argument("file", help="a .mcap file")
+    ins.set_defaults(func=_cmd_inspect)
+    mcap_sub = _group(sub, "mcap", "MCAP file tools")
+    rc = mcap_sub.add_parser(
+        "recover",
+        help="salvage every complete record of a crashed recording into a valid file",
+        description="Copies every message of every complete chunk of FILE (no footer, a torn "
+        "last chunk) with its topic, schema, times and bytes into a finished MCAP file.",
+    )
+    rc.add_argument("file", help="the damaged .mcap")
+    rc.add_argument("-o", "--out", help="output (default: FILE.recovered.mcap)")
+    rc.set_defaults(func=_cmd_mcap_recover)
     return parser
 
 
@@ -347,6 +400,8 @@ SERVICES = {
     "up": ("services.up", "the live pipeline on an embedded Zenoh network: fpga-sim -> featurizer"),
     "fpga-sim": ("services.fpga_sim", "the simulated FPGA: raw chunks, truth, control"),
     "featurizer": ("services.featurizer", "ring-buffer featurizer: periods and windows"),
+    "record": ("services.recorder", "record afm/<instrument>/** to rotating MCAP files"),
+    "replay": ("replay.play", "republish an MCAP recording with its original timing"),
 }
 
 

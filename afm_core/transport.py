@@ -76,6 +76,12 @@ class Publisher:
     def put(self, payload: bytes | bytearray | str) -> None:
         self._pub.put(payload)
 
+    @property
+    def matched(self) -> bool:
+        """Whether a matching subscriber is known yet (declarations travel on their own:
+        puts right after a session connects can find nobody and go nowhere)."""
+        return bool(self._pub.matching_status.matching)
+
 
 class Inbox:
     """Samples of a subscription in Zenoh's own bounded FIFO channel, read by the caller.

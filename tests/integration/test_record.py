@@ -1,0 +1,284 @@
+"""Recorder, replay and recover with real processes over Zenoh on loopback."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+
+import pytest
+
+from afm_core import keys
+from afm_core.bench import stream_commands
+from afm_core.transport import Session, TransportConfig
+from replay import mcap_io
+from tests.integration.test_stream import SWEEP, free_endpoint, start, stop
+
+RECORDER = [sys.executable, "-m", "services.recorder", "--log-level", "WARNING"]
+
+
+class Tap:
+    """A test-side peer that keeps every payload of afm/<instrument>/**, bytes as
+    received, per key in arrival order."""
+
+    def __init__(self, endpoint: str, instrument: str = "sim0", listen: bool = False) -> None:
+        cfg = (
+            TransportConfig(listen=[endpoint])
+            if listen
+            else TransportConfig(connect=[endpoint], listen=["tcp/127.0.0.1:0"])
+        )
+        self.session = Session(cfg)
+        self.lock = threading.Lock()
+        self.by_key: dict[str, list[bytes]] = defaultdict(list)
+        self.arrivals: list[tuple[str, bytes, int]] = []
+        self.session.subscribe(keys.everything(instrument), self._on)
+
+    def _on(self, key: str, payload: bytes) -> None:
+        with self.lock:
+            self.by_key[key].append(payload)
+            self.arrivals.append((key, payload, time.monotonic_ns()))
+
+    def status(self, service: str, instrument: str = "sim0") -> dict:
+        with self.lock:
+            got = self.by_key.get(keys.status(instrument, service))
+            return json.loads(got[-1]) if got else {}
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate(self):
+                return True
+            time.sleep(0.02)
+        return False
+
+    def control(self, command: str) -> None:
+        reply = self.session.query(
+            keys.key("sim0", keys.CONTROL), json.dumps({"command": command}).encode()
+        )
+        assert json.loads(reply[0])["ok"]
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def _counter(service: str, name: str):
+    return lambda tap: tap.status(service).get("counters", {}).get(name, 0)
+
+
+@pytest.fixture
+def live(tmp_path, request):
+    """fpga_sim (idle, pace max) -> featurizer, a recorder, and a tap on every key;
+    ``request.param``: extra fpga_sim flags."""
+    ep = free_endpoint()
+    cmds = stream_commands(ep, [*SWEEP, *getattr(request, "param", [])], 131072)
+    procs = {
+        "fpga_sim": start(cmds["fpga_sim"]),
+        "featurizer": start([*cmds["featurizer"], "--thin", "10"]),
+        "recorder": start([*RECORDER, "-e", ep, "--out", str(tmp_path / "rec"), "--chunk-mb", "1"]),
+    }
+    tap = Tap(ep)
+    try:
+        up = tap.wait_for(lambda t: all(t.status(s) for s in procs), 60)
+        assert up, "services did not come up"
+        yield tap, procs, tmp_path
+    finally:
+        tap.close()
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+
+
+def _run_to_the_end(tap: Tap) -> None:
+    tap.control("start")
+    raw, stop_key = keys.key("sim0", keys.RAW), keys.key("sim0", keys.RUN_STOP)
+    assert tap.wait_for(lambda t: t.by_key.get(stop_key), 60)
+    n_raw = len(tap.by_key[raw])
+    # the featurizer's last periods are out, and the recorder has taken all of it in
+    assert tap.wait_for(lambda t: _counter("featurizer", "chunks_ok")(t) == n_raw, 30)
+    n_data = sum(len(v) for k, v in tap.by_key.items() if "/status/" not in k)
+    assert tap.wait_for(lambda t: _counter("recorder", "received")(t) >= n_data, 30)
+
+
+def _not_status(topic: str) -> bool:
+    return "/status/" not in topic
+
+
+def _same_statuses(recorded: list[bytes], tapped: list[bytes]) -> bool:
+    """Status beats run all the time and the tap joined later than the recorder: every
+    recorded beat from the tap's first one on is one the tap has, bytes equal."""
+    first = json.loads(tapped[0])["seq"] if tapped else 0
+    later = [p for p in recorded if json.loads(p)["seq"] >= first]
+    return set(later) <= set(tapped)
+
+
+def test_a_live_run_is_recorded_byte_for_byte(live) -> None:
+    tap, procs, _ = live
+    _run_to_the_end(tap)
+    rc = stop(procs["recorder"])
+    out, err = procs["recorder"].communicate()
+    assert rc == 0, err
+    final = json.loads(out.strip().splitlines()[-1])
+    (path,) = final["paths"]
+    recorded = defaultdict(list)
+    for r in mcap_io.read_messages(path):
+        recorded[r.topic].append(r)
+    # every message of the run, on its key, in order, bytes identical to what the tap got
+    data_keys = {k for k in tap.by_key if _not_status(k)}
+    assert {k for k in recorded if _not_status(k)} == data_keys
+    assert {keys.name_of(k)[1] for k in data_keys} >= {"raw", "periods", "windows", "truth"}
+    for k in data_keys:
+        assert [r.data for r in recorded[k]] == tap.by_key[k], k
+        assert [r.sequence for r in recorded[k]] == list(range(len(tap.by_key[k])))
+    # status messages: the ones both saw are the same bytes
+    for k, recs in recorded.items():
+        if not _not_status(k):
+            assert _same_statuses([r.data for r in recs], tap.by_key[k]), k
+    # the recorder's own counts agree with the file
+    s = mcap_io.summarize(path)
+    assert s["complete"] and s["messages"] == final["written"] == final["received"]
+    assert final["dropped_buffer_full"] == final["dropped_write_error"] == 0
+    assert final["pending"] == 0
+    assert all(t["seq_gaps"] == 0 for t in s["topics"])
+    meta = s["metadata"]
+    assert meta["modewatch"]["software_version"] and meta["modewatch"]["instrument"] == "sim0"
+    (run,) = [v for k, v in meta.items() if k.startswith("run ")]
+    assert json.loads(run["config"])["sweep"]["step_hz"] == 500
+    # afm inspect prints the same summary
+    cli = subprocess.run(
+        [sys.executable, "-m", "afm_core.cli", "inspect", path], capture_output=True, text=True
+    )
+    assert cli.returncode == 0 and json.loads(cli.stdout)["messages"] == s["messages"]
+    for name in ("fpga_sim", "featurizer"):
+        assert stop(procs[name]) == 0
+
+
+#: a replayed message arrives within this of its original spacing (÷ rate), counted from
+#: the first message; measured on a busy 2-core machine: max 0.02-0.15 s (scheduler
+#: stalls), median ~0.01 s
+REPLAY_TOLERANCE_S = 0.25
+REPLAY_MEDIAN_TOLERANCE_S = 0.05
+
+
+def test_replay_into_a_second_recorder_gives_the_same_messages_in_order(live) -> None:
+    tap, procs, tmp = live
+    _run_to_the_end(tap)
+    assert stop(procs["recorder"]) == 0
+    out, _ = procs["recorder"].communicate()
+    (path,) = json.loads(out.strip().splitlines()[-1])["paths"]
+    original = [r for r in mcap_io.read_messages(path) if _not_status(r.topic)]
+
+    ep2 = free_endpoint()
+    tap2 = Tap(ep2, instrument="sim0-replay", listen=True)
+    rec2 = start([*RECORDER, "-e", ep2, "-i", "sim0-replay", "--out", str(tmp / "rec2")])
+    try:
+        assert tap2.wait_for(lambda t: t.status("recorder", "sim0-replay"), 30)
+        rate = 1.0
+        play = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "afm_core.cli",
+                "replay",
+                path,
+                "-e",
+                ep2,
+                "--rate",
+                str(rate),
+                "--topics",
+                "raw",
+                "periods",
+                "windows",
+                "truth",
+                "run/*",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert play.returncode == 0, play.stderr
+        assert json.loads(play.stdout)["published"] == len(original)
+        n = len(original)
+        assert tap2.wait_for(
+            lambda t: sum(len(v) for k, v in t.by_key.items() if _not_status(k)) >= n, 30
+        )
+        # the recorder got them at the same time as the tap; two more beats of its status
+        # say it is past them (SIGTERM then writes whatever is still buffered)
+        beats = len(tap2.by_key[keys.status("sim0-replay", "recorder")])
+        assert tap2.wait_for(
+            lambda t: len(t.by_key[keys.status("sim0-replay", "recorder")]) >= beats + 2, 10
+        )
+        assert stop(rec2) == 0
+        out2, _ = rec2.communicate()
+    finally:
+        tap2.close()
+        if rec2.poll() is None:
+            rec2.kill()
+    (path2,) = json.loads(out2.strip().splitlines()[-1])["paths"]
+    again = [r for r in mcap_io.read_messages(path2) if _not_status(r.topic)]
+    # the same messages in the same order, on the replay instrument's keys, bytes unchanged
+    assert [r.data for r in again] == [r.data for r in original]
+    assert [r.topic for r in again] == [
+        r.topic.replace("afm/sim0/", "afm/sim0-replay/", 1) for r in original
+    ]
+    # and with the original spacing, divided by the rate
+    t0, u0 = original[0].log_time, again[0].log_time
+    errors = [
+        abs((b.log_time - u0) - (a.log_time - t0) / rate) / 1e9
+        for a, b in zip(original, again, strict=True)
+    ]
+    assert max(errors) <= REPLAY_TOLERANCE_S, max(errors)
+    assert sorted(errors)[len(errors) // 2] <= REPLAY_MEDIAN_TOLERANCE_S, errors
+    span = (original[-1].log_time - t0) / 1e9 / rate
+    assert span > 0.05  # the run took real time: the check above means something
+
+
+@pytest.mark.parametrize("live", [["--dwell", "0.04"]], indirect=True)  # a longer run
+def test_sigkill_mid_run_then_recover_keeps_everything_up_to_the_last_chunk(live) -> None:
+    tap, procs, tmp = live
+    raw = keys.key("sim0", keys.RAW)
+    tap.control("start")
+
+    # kill mid-run, once the file holds several raw chunks (1 MiB MCAP chunks)
+    def file_size(_) -> int:
+        files = list((tmp / "rec").glob("*.mcap"))
+        return files[0].stat().st_size if files else 0
+
+    assert tap.wait_for(lambda t: file_size(t) > 8e6, 30)
+    seen = file_size(tap)
+    procs["recorder"].send_signal(signal.SIGKILL)
+    procs["recorder"].wait(timeout=10)
+    assert not tap.by_key.get(keys.key("sim0", keys.RUN_STOP)), "killed after the run"
+    (crashed,) = (tmp / "rec").glob("*.mcap")
+    with pytest.raises(mcap_io.McapError):
+        list(mcap_io.read_messages(crashed))
+    fixed = tmp / "fixed.mcap"
+    cli = subprocess.run(
+        [sys.executable, "-m", "afm_core.cli", "mcap", "recover", str(crashed), "-o", str(fixed)],
+        capture_output=True,
+        text=True,
+    )
+    assert cli.returncode == 0, cli.stderr
+    report = json.loads(cli.stdout)
+    assert not report["complete_source"]
+    got = defaultdict(list)
+    for r in mcap_io.read_messages(fixed):
+        got[r.topic].append(r.data)
+    # at least everything that was in the file before the kill
+    assert report["salvaged_bytes"] >= seen
+    assert report["messages"] == sum(map(len, got.values())) > 0
+    assert got[raw]
+    # per data key: exactly the first messages the tap received, byte for byte
+    for k, payloads in got.items():
+        if _not_status(k):
+            assert payloads == tap.by_key[k][: len(payloads)], k
+        else:
+            assert _same_statuses(payloads, tap.by_key[k]), k
+    s = mcap_io.summarize(fixed)
+    assert s["complete"] and s["metadata"]["modewatch"]["instrument"] == "sim0"
+    assert tap.wait_for(lambda t: t.by_key.get(keys.key("sim0", keys.RUN_STOP)), 60)
+    for name in ("fpga_sim", "featurizer"):
+        assert stop(procs[name]) == 0
