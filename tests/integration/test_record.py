@@ -282,3 +282,19 @@ def test_sigkill_mid_run_then_recover_keeps_everything_up_to_the_last_chunk(live
     assert tap.wait_for(lambda t: t.by_key.get(keys.key("sim0", keys.RUN_STOP)), 60)
     for name in ("fpga_sim", "featurizer"):
         assert stop(procs[name]) == 0
+
+
+def test_up_with_record_adds_the_recorder_and_finishes_its_file(tmp_path) -> None:
+    port = free_endpoint().rsplit(":", 1)[1]
+    cmd = [sys.executable, "-m", "afm_core.cli", "up", "--port", port, "--duration", "4"]
+    out = subprocess.run(
+        [*cmd, "--record", str(tmp_path), "-q"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    (path,) = tmp_path.glob("sim0-*.mcap")
+    s = mcap_io.summarize(path)  # stopped by afm up: a finished file
+    assert s["complete"] and not s["stopped"]
+    assert "afm/sim0/status/recorder" in {t["topic"] for t in s["topics"]}
