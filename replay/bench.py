@@ -1,9 +1,8 @@
 """``afm bench record``: the recorder's sustained write rate for a 250 MS/s raw stream
 (500 MB/s of int16) beside the disk's own sequential write rate, same folder, same run.
 
-(1) disk: as many bytes as the stream (before) and the recording (after) took, in 1 MiB
-    blocks of incompressible data, fsynced, timed from the first write to the end of
-    fsync; the faster of the two probes is the disk's rate.
+(1) disk: as many bytes as the stream, in 1 MiB blocks of incompressible data, fsynced,
+    timed from the first write to the end of fsync; before and after every recorder run.
 (2) writer alone: ``McapFile`` in this process, the same payloads, closed and fsynced.
 (3) recorder: the ``services.recorder`` process subscribed over Zenoh; this process
     publishes raw chunks paced at 250 MS/s (or as fast as it can, when it cannot keep
@@ -141,6 +140,8 @@ def recorder_rate(directory: Path, seconds: float, chunk: int) -> dict:
     samples = _payloads(chunk)
     n = max(1, int(seconds * REALTIME_SPS / chunk))
     interval = chunk / REALTIME_SPS
+    # encoded up front, so that the publisher's own work in the timed window is the put
+    payloads = [_encode(i, samples[i % len(samples)], 0) for i in range(n)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         with Session(TransportConfig(listen=[ep])) as session:  # the recorder connects
@@ -159,7 +160,7 @@ def recorder_rate(directory: Path, seconds: float, chunk: int) -> dict:
                     time.sleep(due - now)
                 elif now - due > interval:
                     behind += 1
-                pub.put(_encode(i, samples[i % len(samples)], time.time_ns()))
+                pub.put(payloads[i])
             t_published = time.perf_counter()
             time.sleep(0.2)  # the last puts are on the wire before the recorder is told
         proc.send_signal(signal.SIGTERM)
@@ -178,7 +179,7 @@ def recorder_rate(directory: Path, seconds: float, chunk: int) -> dict:
     total_s = t_done - t0
     return {
         "chunks_published": n,
-        "chunk_bytes": len(_encode(0, samples[0], 0)),
+        "chunk_bytes": len(payloads[0]),
         "publish_seconds": round(publish_s, 3),
         "published_mb_per_s": round(n * 2 * chunk / publish_s / 1e6, 1),
         "publisher_fell_behind_chunks": behind,
@@ -192,45 +193,64 @@ def recorder_rate(directory: Path, seconds: float, chunk: int) -> dict:
         "dropped_buffer_full": counts.get("dropped_buffer_full", 0),
         "dropped_write_error": counts.get("dropped_write_error", 0),
         "buffer_high_water_mb": round(counts.get("buffer_high_water_bytes", 0) / 2**20, 1),
+        "recorder_cpu_s": counts.get("cpu_s"),
     }
 
 
 def bench_record(
-    seconds: float = 4.0, chunk: int = 262144, directory: str | None = None, keep: bool = False
+    seconds: float = 4.0,
+    chunk: int = 262144,
+    directory: str | None = None,
+    rounds: int = 3,
+    keep: bool = False,
 ) -> dict:
-    """(1) the disk, (2) the writer alone, (3) the recorder over Zenoh, same folder."""
+    """``rounds`` of (disk probe, recorder run), a last disk probe, and the writer alone,
+    all in one folder. Each recorder run is compared with the mean of the probes just
+    before and after it (this disk's fsynced rate varied 139-646 MB/s from one dd to the
+    next); the result is the median of those ratios."""
+    import statistics
+
     from afm_core.bench import machine
 
     base = Path(directory) if directory else None
     if base is not None:
         base.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="afm-bench-record-", dir=base))
+    probe = int(seconds * 2 * REALTIME_SPS)
     try:
-        probe = int(seconds * 2 * REALTIME_SPS)
-        disk_before = disk_rate(work, probe)
-        rec = recorder_rate(work, seconds, chunk)
-        disk_after = disk_rate(work, rec["file_bytes"] or probe)
-        # the faster of the two probes: the stricter comparison on a noisy shared disk
-        disk = max(disk_before, disk_after, key=lambda d: d["mb_per_s"])
+        disks = [disk_rate(work, probe)]
+        recs = []
+        for _ in range(rounds):
+            recs.append(recorder_rate(work, seconds, chunk))
+            disks.append(disk_rate(work, probe))
         n_writer = max(1, int(min(seconds, 2.0) * REALTIME_SPS / chunk))
         writer = writer_rate(work, chunk, n_writer)
     finally:
         if not keep:
             shutil.rmtree(work, ignore_errors=True)
-    target = min(0.9 * disk["mb_per_s"], REALTIME_SPS * 2 / 1e6)
+    disk_mb = [d["mb_per_s"] for d in disks]
+    rec_mb = [r["mb_per_s"] for r in recs]
+    beside = [(disk_mb[i] + disk_mb[i + 1]) / 2 for i in range(rounds)]
+    ratios = [r / d for r, d in zip(rec_mb, beside, strict=True)]
+    ratio = statistics.median(ratios)
+    rec_median = statistics.median(rec_mb)
     return {
         "benchmark": "record",
         "directory": str(work),
         "stream": f"250 MS/s int16 raw chunks of {chunk} samples ({2 * REALTIME_SPS / 1e6:.0f} "
-        f"MB/s), {seconds:g} s",
-        "disk": disk,
-        "disk_probes_mb_per_s": [disk_before["mb_per_s"], disk_after["mb_per_s"]],
+        f"MB/s), {seconds:g} s a round, {rounds} rounds",
+        "disk_mb_per_s": disk_mb,
+        "recorder_mb_per_s": rec_mb,
+        "disk_beside_each_recorder_run_mb_per_s": [round(d, 1) for d in beside],
+        "recorder_to_disk_ratios": [round(x, 3) for x in ratios],
+        "recorder_to_disk_ratio_median": round(ratio, 3),
+        "recorder_median_mb_per_s": round(rec_median, 1),
+        "lost": [r["lost"] for r in recs],
         "writer_alone": writer,
-        "recorder": rec,
-        "recorder_to_disk_ratio": round(rec["mb_per_s"] / disk["mb_per_s"], 3),
+        "recorder_runs": recs,
         "target": "recorder >= 90 % of the disk's rate, or the full 500 MB/s",
-        "meets_target": rec["mb_per_s"] >= target,
+        "meets_target": ratio >= 0.9 or rec_median >= 0.99 * 2 * REALTIME_SPS / 1e6,
         # a sustained stream faster than the disk fills the buffer and then loses: counted
-        "lossless": rec["lost"] == 0,
+        "lossless": all(r["lost"] == 0 for r in recs),
         "machine": machine(),
     }

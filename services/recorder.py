@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import re
 import sys
 import threading
@@ -249,7 +250,9 @@ def main(settings: RecorderSettings, instrument: str, transport: TransportConfig
     rec.drain_and_close()  # the session is closed: nothing more arrives
     counts = rec.counts()
     log.info("recorded: %s", json.dumps(counts, sort_keys=True))
-    print(json.dumps({**counts, "paths": [str(p) for p in rec.recording.paths]}), flush=True)
+    cpu = os.times()
+    done = {**counts, "cpu_s": round(cpu.user + cpu.system, 3)}
+    print(json.dumps({**done, "paths": [str(p) for p in rec.recording.paths]}), flush=True)
     return 0
 
 

@@ -298,3 +298,23 @@ def test_up_with_record_adds_the_recorder_and_finishes_its_file(tmp_path) -> Non
     s = mcap_io.summarize(path)  # stopped by afm up: a finished file
     assert s["complete"] and not s["stopped"]
     assert "afm/sim0/status/recorder" in {t["topic"] for t in s["topics"]}
+
+
+@pytest.mark.slow
+def test_bench_record_prints_the_recorder_beside_the_disk(tmp_path) -> None:
+    cmd = [sys.executable, "-m", "afm_core.cli", "bench", "record", "--seconds", "0.3"]
+    out = subprocess.run(
+        [*cmd, "--dir", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert len(d["disk_mb_per_s"]) == len(d["recorder_mb_per_s"]) + 1 == 4
+    for run in d["recorder_runs"]:
+        # 0.3 s of 500 MB/s fits the recorder's buffer: every chunk is in the file
+        assert run["messages_in_files"] == run["chunks_published"] == 286
+        assert run["lost"] == 0 and run["mb_per_s"] > 0
+    assert d["lossless"] and d["writer_alone"]["mb_per_s"] > 0
+    assert not any(tmp_path.rglob("*.mcap"))  # cleaned up after itself
