@@ -33,6 +33,7 @@ import fnmatch
 import json
 import os
 import struct
+import threading
 import time
 import zlib
 from collections import Counter
@@ -397,10 +398,12 @@ class McapFile:
         self.chunk_count += 1
         self._chunks[kind] = _OpenChunk()
 
-    def close(self) -> None:
-        """Close the open chunks, write the summary and footer, fsync, close the file."""
+    def close(self, background_sync: bool = False) -> threading.Thread | None:
+        """Close the open chunks, write the summary and footer, fsync, close the file.
+        ``background_sync``: fsync and close on a thread of its own (returned), so that a
+        rotation does not stall the writer while gigabytes of dirty pages reach the disk."""
         if self.closed:
-            return
+            return None
         self.flush()
         self._write_records(DataEnd(data_section_crc=0))
         summary_start = self.pos
@@ -440,10 +443,20 @@ class McapFile:
         rb = RecordBuilder()
         Footer(summary_start, offsets_start, crc).write(rb)
         self._write([summary, rb.end(), MAGIC])
-        if self.fsync_on_close:
-            os.fsync(self._fd)
-        os.close(self._fd)
         self.closed = True
+        if background_sync:
+            t = threading.Thread(target=self._sync_and_close, name="mcap-fsync", daemon=True)
+            t.start()
+            return t
+        self._sync_and_close()
+        return None
+
+    def _sync_and_close(self) -> None:
+        try:
+            if self.fsync_on_close:
+                os.fsync(self._fd)
+        finally:
+            os.close(self._fd)
 
     def abandon(self) -> None:
         """Close the descriptor without a footer (after a write error); ``recover`` it."""
@@ -484,6 +497,7 @@ class Recording:
         self._done_bytes = 0
         self._opened = 0.0
         self._extra_metadata: list[tuple[str, dict[str, str]]] = []
+        self._syncs: list[threading.Thread] = []
 
     def _open(self) -> McapFile:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
@@ -525,9 +539,14 @@ class Recording:
             if self._due():
                 self.rotate()
 
-    def rotate(self) -> None:
+    def rotate(self, background_sync: bool = True) -> None:
+        """Finish the current file (its fsync on a thread of its own); the next message
+        opens the next file."""
+        self._syncs = [t for t in self._syncs if t.is_alive()]
         if self.file is not None:
-            self.file.close()
+            t = self.file.close(background_sync)
+            if t is not None:
+                self._syncs.append(t)
             self._done_messages += self.file.flushed_messages
             self._done_bytes += self.file.flushed_bytes
             self.file = None
@@ -545,7 +564,11 @@ class Recording:
         return lost
 
     def close(self) -> None:
-        self.rotate()
+        """Finish the current file and wait until every file is on disk."""
+        self.rotate(background_sync=False)
+        for t in self._syncs:
+            t.join()
+        self._syncs.clear()
 
     @property
     def flushed_messages(self) -> int:

@@ -1,0 +1,105 @@
+"""replay.play on a fake session and a fake clock: order, timing, rate, loop, keys."""
+
+from __future__ import annotations
+
+import pytest
+
+from replay import mcap_io as io
+from replay.play import play, replay_key
+from tests.unit.test_mcap_io import RAW, STATUS, raw_payload, status_payload
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += s
+
+
+class FakeSession:
+    """Records (clock time, key, payload) of every put."""
+
+    def __init__(self, clock: FakeClock) -> None:
+        self.clock = clock
+        self.puts: list[tuple[float, str, bytes]] = []
+
+    def publisher(self, key: str):
+        session = self
+
+        class Pub:
+            matched = True
+
+            def put(self, payload) -> None:
+                session.puts.append((session.clock(), key, payload))
+
+        return Pub()
+
+
+@pytest.fixture
+def recording(tmp_path):
+    """Raw every 10 ms, status every 100 ms, for 0.5 s (log times in ns)."""
+    path = tmp_path / "r.mcap"
+    f = io.McapFile(path)
+    sent = []
+    for i in range(50):
+        t = 1_000_000_000 + i * 10_000_000
+        sent.append((RAW, raw_payload(i, 256), t))
+        if i % 10 == 0:
+            sent.append((STATUS, status_payload(i // 10), t + 1))
+    for topic, payload, t in sent:
+        f.write(topic, payload, t)
+    f.close()
+    return path, sent
+
+
+@pytest.mark.parametrize("rate", [1.0, 4.0])
+def test_original_order_and_spacing_divided_by_the_rate(recording, rate) -> None:
+    path, sent = recording
+    clock = FakeClock()
+    session = FakeSession(clock)
+    counts = play(str(path), session, rate=rate, sleep=clock.sleep, clock=clock)
+    assert counts["published"] == len(sent) and counts["unmatched_keys_at_start"] == 0
+    assert [p for _, _, p in session.puts] == [p for _, p, _ in sent]
+    t0 = session.puts[0][0]
+    for (t, _, _), (_, _, log) in zip(session.puts, sent, strict=True):
+        assert t - t0 == pytest.approx((log - sent[0][2]) / 1e9 / rate, abs=1e-9)
+    # keys move to the replay instrument; payload bytes do not change
+    assert {k for _, k, _ in session.puts} == {"afm/sim0-replay/raw", "afm/sim0-replay/status/x"}
+
+
+def test_max_rate_never_waits_and_topics_and_instrument_are_chosen(recording) -> None:
+    path, sent = recording
+    clock = FakeClock()
+    session = FakeSession(clock)
+    play(str(path), session, rate=0, topics=["status/*"], instrument="lab", clock=clock)
+    assert clock.t == 100.0  # no sleep at all
+    assert [p for _, _, p in session.puts] == [p for t, p, _ in sent if t == STATUS]
+    assert {k for _, k, _ in session.puts} == {"afm/lab/status/x"}
+
+
+def test_loop_plays_again_until_stopped(recording) -> None:
+    path, sent = recording
+
+    clock = FakeClock()
+    session = FakeSession(clock)
+
+    class StopAfter:  # SIGTERM after two passes and three messages
+        @property
+        def stopped(self) -> bool:
+            return len(session.puts) >= 2 * len(sent) + 3
+
+    stop = StopAfter()
+    counts = play(str(path), session, rate=0, loop=True, stopper=stop, clock=clock)
+    assert counts["passes"] == 2 and counts["published"] == 2 * len(sent) + 3
+    assert [p for _, _, p in session.puts[len(sent) : 2 * len(sent)]] == [p for _, p, _ in sent]
+
+
+def test_replay_key_rewrites_only_the_instrument() -> None:
+    assert replay_key("afm/sim0/status/featurizer", None) == "afm/sim0-replay/status/featurizer"
+    assert replay_key("afm/sim0/raw", "bench2") == "afm/bench2/raw"
+    with pytest.raises(ValueError):
+        replay_key("other/thing", None)

@@ -1,0 +1,49 @@
+"""The recorder's buffer and writer without a network: drops are counted, counts add up."""
+
+from __future__ import annotations
+
+import pytest
+from pydantic import ValidationError
+
+from replay import mcap_io as io
+from services.recorder import Intake, Recorder, RecorderSettings
+from tests.unit.test_mcap_io import RAW, STATUS, raw_payload, status_payload
+
+
+def test_a_full_buffer_drops_and_counts_never_blocks() -> None:
+    intake = Intake(capacity=3 * len(raw_payload(0)))
+    for i in range(5):
+        intake.put(RAW, raw_payload(i))
+    c = intake.counters
+    assert (c["received"], c["dropped_buffer_full"]) == (5, 2)
+    got = [intake.get(0) for _ in range(4)]
+    assert [g is not None for g in got] == [True, True, True, False]
+    times = [g[2] for g in got[:3]]
+    assert times == sorted(set(times))  # strictly increasing receive times
+
+
+def test_counts_add_up_and_raw_is_thinned_by_sequence(tmp_path) -> None:
+    settings = RecorderSettings(out=str(tmp_path), raw="every:3", buffer_mb=0.05)
+    rec = Recorder(settings, "sim0", {"software_version": "1"})
+    for i in range(12):
+        rec.intake.put(RAW, raw_payload(i))
+        rec.intake.put(STATUS, status_payload(i))
+    rec.intake.put(STATUS, b"garbage")
+    rec.drain_and_close()
+    c = rec.counts()
+    accounted = (
+        c["written"] + c["pending"] + c["dropped_buffer_full"] + c["dropped_write_error"]
+    ) + c["raw_skipped"]
+    assert c["received"] == 25 == accounted
+    assert c["dropped_buffer_full"] > 0  # 50 KiB of buffer for ~110 KiB offered
+    assert c["unparsed"] == 1 and c["pending"] == 0
+    (path,) = rec.recording.paths
+    raw_seqs = [r.sequence for r in io.read_messages(path, [RAW]) if r.schema]
+    assert raw_seqs and all(s % 3 == 0 for s in raw_seqs)
+    assert io.summarize(path)["messages"] == c["written"]
+
+
+def test_bad_raw_policy_is_refused() -> None:
+    for bad in ("every:0", "some", "every:x"):
+        with pytest.raises(ValidationError, match="--raw"):
+            RecorderSettings(raw=bad)
