@@ -374,6 +374,10 @@ class McapFile:
         ) + struct.pack(f"<I{len(comp)}sQ", len(comp), comp, body_len)
         start = self.pos
         self._write([head, *body])
+        # the chunk is in the file: recoverable from here on, even if its index is not
+        self.flushed_messages += chunk.messages
+        self.chunk_count += 1
+        self._chunks[kind] = _OpenChunk()
         index_start = self.pos
         rb = RecordBuilder()
         offsets = {}
@@ -394,9 +398,6 @@ class McapFile:
                 uncompressed_size=chunk.size,
             )
         )
-        self.flushed_messages += chunk.messages
-        self.chunk_count += 1
-        self._chunks[kind] = _OpenChunk()
 
     def close(self, background_sync: bool = False) -> threading.Thread | None:
         """Close the open chunks, write the summary and footer, fsync, close the file.

@@ -160,10 +160,14 @@ class Recorder:
             self.counters["unparsed"] += 1
         elif info.schema == "afm.RunStart":
             self._note_run(payload)
+        f = self.recording.file
+        before = f.messages if f is not None else 0
         try:
             self.recording.write(key, payload, t_ns, info)
         except OSError as exc:
-            self._write_failed(exc, 1)
+            f = self.recording.file
+            taken = f is not None and f.messages > before  # then it is among the pending
+            self._write_failed(exc, 0 if taken else 1)
 
     def _note_run(self, payload: bytes) -> None:
         """A run's start, as a metadata record too (config and software version)."""

@@ -47,3 +47,32 @@ def test_bad_raw_policy_is_refused() -> None:
     for bad in ("every:0", "some", "every:x"):
         with pytest.raises(ValidationError, match="--raw"):
             RecorderSettings(raw=bad)
+
+
+def test_a_write_error_loses_only_what_was_not_on_disk_and_says_so(tmp_path, monkeypatch) -> None:
+    import errno
+    import os
+
+    settings = RecorderSettings(out=str(tmp_path), chunk_mb=0.02)  # ~2 raw chunks a chunk
+    rec = Recorder(settings, "sim0", {"software_version": "1"})
+    real = os.writev
+    calls = {"n": 0}
+
+    def flaky(fd, pieces):
+        if sum(map(len, pieces)) > 16384:  # a raw chunk record
+            calls["n"] += 1
+            if calls["n"] == 4:  # the disk is full, once
+                raise OSError(errno.ENOSPC, "No space left on device")
+        return real(fd, pieces)
+
+    monkeypatch.setattr(io.os, "writev", flaky)
+    for i in range(30):
+        rec.intake.put(RAW, raw_payload(i))
+    rec.drain_and_close()
+    c = rec.counts()
+    assert c["dropped_write_error"] == 3 and c["files"] == 2  # the chunk that failed
+    assert c["received"] == c["written"] + c["dropped_write_error"] == 30
+    # the first file keeps what reached it before the error (recover it); the second is whole
+    first, second = rec.recording.paths
+    fixed = io.recover(first, tmp_path / "fixed.mcap")
+    assert fixed.messages + io.summarize(second)["messages"] == c["written"]
