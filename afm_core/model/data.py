@@ -111,9 +111,14 @@ def from_sweep(
     noise_rms_nm: float = 0.0,
     rng: np.random.Generator | None = None,
     rule: ModeRule | None = None,
+    noisy_targets: bool = True,
 ) -> Windows:
     """Samples of every step of ``r``: its transient periods (if recorded) in order, then
-    ``steady_samples`` copies of the steady orbit (each with its own noise)."""
+    ``steady_samples`` copies of the steady orbit (each with its own noise).
+
+    noisy_targets False: noise on the inputs only, the targets are the noise-free next
+    period (the simulator knows it): a forecaster trained so learns the signal, and the
+    noise no longer dominates its loss."""
     rule = rule or ModeRule()
     rng = rng or np.random.default_rng(0)
     params = r.params
@@ -134,7 +139,8 @@ def from_sweep(
     y = y.reshape(S * P, horizon, 2).copy()
     if noise_rms_nm > 0:
         x += featurizer_noise(x.shape[:-1], noise_rms_nm, rng)
-        y += featurizer_noise((*y.shape[:-2], n), noise_rms_nm, rng)[:, :horizon]
+        if noisy_targets:
+            y += featurizer_noise((*y.shape[:-2], n), noise_rms_nm, rng)[:, :horizon]
     ratio = np.stack([r.ratio(2), r.ratio(3)], axis=1)[step]
     return Windows(
         x=x,

@@ -4,7 +4,8 @@ Data: dataset1 sweeps at several drive amplitudes, forward and backward, with th
 transient periods after every frequency step (steady orbits repeat exactly, so they
 alone teach nothing) and photodetector noise as the featurizer's windows carry it.
 Every fifth frequency is held out for validation. Adam, lr 1e-3, batch 25 (Table A.1);
-loss: mean squared error of the next horizon points of both channels, normalised.
+loss: mean squared error of the next horizon points of both channels, normalised, against
+the noise-free next period (inputs carry the noise).
 
 Writes to OUT: checkpoint.pt (weights, the config that rebuilds the model, the
 normalisation), model.ts + model.json (the TorchScript artifact and its manifest) and
@@ -51,6 +52,8 @@ class TrainPreset:
     #: fundamental of the input window (MEASUREMENTS section 8: the lever that worked);
     #: "delta": forecast the change from this period to the next
     target: str = "residual"
+    #: forecast the noise-free next period from noisy inputs (False: the noisy one)
+    clean_targets: bool = True
     #: fit the mode-flag probes (afm_core.model.flags) after training and store them
     calibrate: bool = True
 
@@ -88,7 +91,14 @@ def build_data(p: TrainPreset, progress: Callable[[str, int], Callable[[int], No
             transient_periods=p.transient_periods,
         )
         parts.append(
-            from_sweep(r, p.model.horizon, steady_samples=2, noise_rms_nm=p.noise_rms_nm, rng=rng)
+            from_sweep(
+                r,
+                p.model.horizon,
+                steady_samples=2,
+                noise_rms_nm=p.noise_rms_nm,
+                rng=rng,
+                noisy_targets=not p.clean_targets,
+            )
         )
     w = Windows.concat(parts)
     f_index = np.round((w.omega - 0.97) / p.omega_step).astype(int)
@@ -209,7 +219,9 @@ def train(
         "training": {
             "data": f"dataset1, y in {list(p.y_values)}, Omega 0.97..1.07 step "
             f"{p.omega_step}, forward and backward, {p.transient_periods} transient periods "
-            f"a step, noise {p.noise_rms_nm} nm RMS; every {p.holdout_every}th frequency "
+            f"a step, noise {p.noise_rms_nm} nm RMS on the inputs"
+            f"{', noise-free targets' if p.clean_targets else ' and targets'}; "
+            f"every {p.holdout_every}th frequency "
             "held out",
             "epochs": p.epochs,
             "batch": p.batch,
