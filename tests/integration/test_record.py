@@ -157,10 +157,12 @@ def test_a_live_run_is_recorded_byte_for_byte(live) -> None:
 
 
 #: a replayed message arrives within this of its original spacing (÷ rate), counted from
-#: the first message; measured on a busy 2-core machine: max 0.02-0.15 s (scheduler
-#: stalls), median ~0.01 s
-REPLAY_TOLERANCE_S = 0.25
+#: the first message. Measured on a busy 2-core machine (load 4): median ~0.01 s, max
+#: 0.02-0.27 s, the max being one stall (the first raw chunk, which pays Zenoh's lazy
+#: shared-memory setup, or the scheduler) that the schedule then catches up on.
 REPLAY_MEDIAN_TOLERANCE_S = 0.05
+REPLAY_P95_TOLERANCE_S = 0.1
+REPLAY_MAX_TOLERANCE_S = 0.5
 
 
 def test_replay_into_a_second_recorder_gives_the_same_messages_in_order(live) -> None:
@@ -230,8 +232,10 @@ def test_replay_into_a_second_recorder_gives_the_same_messages_in_order(live) ->
         abs((b.log_time - u0) - (a.log_time - t0) / rate) / 1e9
         for a, b in zip(original, again, strict=True)
     ]
-    assert max(errors) <= REPLAY_TOLERANCE_S, max(errors)
-    assert sorted(errors)[len(errors) // 2] <= REPLAY_MEDIAN_TOLERANCE_S, errors
+    ranked = sorted(errors)
+    assert ranked[len(ranked) // 2] <= REPLAY_MEDIAN_TOLERANCE_S, errors
+    assert ranked[int(0.95 * len(ranked))] <= REPLAY_P95_TOLERANCE_S, errors
+    assert ranked[-1] <= REPLAY_MAX_TOLERANCE_S, errors
     span = (original[-1].log_time - t0) / 1e9 / rate
     assert span > 0.05  # the run took real time: the check above means something
 
