@@ -79,13 +79,18 @@ class InferenceConfig(BaseModel):
     batch_ms: Annotated[
         float, Field(description="A batch is due when its oldest window waited this, ms", ge=0)
     ] = 2.0
+    # A window waits behind at most queue / batch model calls: 128 at about 1 ms a window
+    # (3 x 64 units, one thread) bounds the wait near 130 ms when the model falls behind.
     queue: Annotated[
         int, Field(description="Windows waiting at most; beyond, the oldest are dropped", ge=1)
-    ] = 1024
+    ] = 128
+    # The rolled forecast costs three model calls (horizon N / 3), the flags one: every
+    # window's forecast would quarter the windows analysed a second. One in ten is a
+    # model-health signal at a tenth of that cost.
     forecast_every: Annotated[
         int,
         Field(description="Forecast the next period of every k-th analysed window (0: none)", ge=0),
-    ] = 1
+    ] = 10
     debounce: DebounceConfig = DebounceConfig()
     source_mode2: Annotated[
         str | None, Field(description="Alert source of mode 2: a flag source or 'both'")
@@ -265,10 +270,26 @@ class InferenceNode:
             }
             self.sources[mode] = source
             self.debouncers[mode] = Debouncer(mode, names, on, off, d.windows)
+        self._warm_up()
         self.queue: deque[Window] = deque()
         self._run: str | None = None
         self._seq_out = dict.fromkeys((keys.PRED, keys.MODES, keys.ALERTS), 0)
         self._new_run_state()
+
+    def _warm_up(self) -> None:
+        """One batch of zeros through the model and the flags: TorchScript optimises on
+        its first calls (slow ones), and a manifest whose flags do not fit the network's
+        features fails here, at start, not on the first live window."""
+        x = np.zeros((self.config.batch, self.predictor.points, 2), np.float32)
+        x[:, :, 0] = np.cos(2 * np.pi * np.arange(self.predictor.points) / x.shape[1])
+        for rows in (x, x[:1], x):
+            try:
+                step = self.predictor(rows)
+                self.flagset.flags(self.flagset.probabilities(window_features(rows, step.cells)))
+            except (ValueError, IndexError, RuntimeError) as exc:
+                raise ValueError(f"the model's flags do not fit its network: {exc}") from exc
+        if self.config.forecast_every:
+            self.predictor.next_period(x[:1])
 
     # --- state ----------------------------------------------------------------------
     def _new_run_state(self) -> None:

@@ -12,7 +12,6 @@ restarted more than ``--max-restarts`` times within ``--restart-window`` seconds
 from __future__ import annotations
 
 import argparse
-import importlib.resources
 import logging
 import subprocess
 import sys
@@ -125,7 +124,9 @@ def children(args: argparse.Namespace) -> list[Child]:
 
 def default_model_exists() -> bool:
     """Whether the shipped model is installed (without importing torch to find out)."""
-    return importlib.resources.files("afm_core.model").joinpath("default", "model.ts").is_file()
+    from afm_core.model.shipped import DEFAULT_MODEL
+
+    return DEFAULT_MODEL.is_file()
 
 
 class StatusLine:

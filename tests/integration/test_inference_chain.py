@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -101,9 +103,16 @@ def _transitions(truth: list[m.Truth]) -> tuple[float, float]:
     return steps[on].drive_frequency_hz, steps[off].drive_frequency_hz
 
 
+#: another model for the whole-chain test (a development checkout before the shipped one)
+CHAIN_MODEL = os.environ.get("AFM_CHAIN_MODEL")
+CHAIN_ARGS = ["--source-mode2", "harmonic", *(["--model", CHAIN_MODEL] if CHAIN_MODEL else [])]
+
+
 @pytest.mark.slow
-@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="the shipped model is not in the tree")
-@pytest.mark.parametrize("chain", [(["--source-mode2", "harmonic"],)], indirect=True)
+@pytest.mark.skipif(
+    not (CHAIN_MODEL or DEFAULT_MODEL.exists()), reason="the shipped model is not in the tree"
+)
+@pytest.mark.parametrize("chain", [(CHAIN_ARGS,)], indirect=True)
 def test_mode2_alerts_match_the_truth_across_the_onset(chain) -> None:
     """The shipped model's mode-2 onset and clear lie within two sweep steps of the truth."""
     assert chain.ready(), "services did not come up"
@@ -167,7 +176,9 @@ def test_overload_drops_the_oldest_windows_and_keeps_latency_bounded(small_model
     """A model 30 ms a batch slower behind a stream of windows at pace max (thin 10): the
     queue of 64 drops the oldest, and latency stays bounded by the queue (64 windows at
     batch 16: 4 batches), not by the backlog."""
-    c = Chain(["--model", str(small_model), "--queue", "64", "--batch", "16", "--slow-ms", "30"])
+    sweep = [*SWEEP[:-4], "--dwell", "0.002", "--direction", "forward"]  # 4x the windows
+    args = ["--model", str(small_model), "--queue", "64", "--batch", "16", "--slow-ms", "30"]
+    c = Chain(args, sweep=sweep)
     try:
         assert c.ready()
         assert c.listener.control(command="start").ok
@@ -184,13 +195,15 @@ def test_overload_drops_the_oldest_windows_and_keeps_latency_bounded(small_model
         counters = st.counters
         assert counters["dropped"] > 0
         assert counters["windows_analysed"] + counters["dropped"] == counters["windows_in"]
-        # a window waits behind at most queue / batch batches (and its own): without the
-        # drops, the last would have waited for the whole backlog
+        # a window waits for the batch in progress when it arrives, then for at most
+        # queue / batch batches, its own included (one more for the noise of a loaded
+        # machine's batch times); without the drops the last would wait for the backlog
         per_batch_ms = counters["model_us"] / 1e3 / counters["batches"]
         assert per_batch_ms >= 30
-        bound = (64 / 16 + 1) * per_batch_ms + 100
+        bound = (1 + 64 / 16 + 1) * per_batch_ms + 300  # (a first call at a new batch
+        # shape re-optimises the TorchScript graph: one batch can take several times more)
         backlog = counters["windows_in"] / 16 * per_batch_ms
-        assert st.gauges["latency_p99_ms"] < bound < backlog, (st.gauges, bound, backlog)
+        assert st.gauges["latency_p99_ms"] < bound < backlog / 2, (st.gauges, bound, backlog)
         assert stop(c.procs["inference"]) == 0
     finally:
         c.close()
@@ -210,3 +223,52 @@ def test_afm_alerts_prints_the_instrument_state() -> None:
         assert stop(proc) == 0
     finally:
         fpga.kill()
+
+
+def test_alert_client_iterates_alerts_and_counts_garbage() -> None:
+    """AlertClient as an iterator, on a peer that publishes alerts by hand."""
+    from afm_core.client import AlertClient
+    from afm_core.transport import Session, TransportConfig
+
+    ep = free_endpoint()
+    with Session(TransportConfig(listen=[ep])) as pub_session:
+        pub = pub_session.publisher(keys.key("sim0", keys.ALERTS))
+        client = AlertClient(TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"]))
+        alert = m.Alert.make(
+            instrument="sim0",
+            run_id="r",
+            seq=0,
+            t_ns=1,
+            mode=2,
+            transition="onset",
+            cause="debounced",
+            drive_frequency_hz=169e3,
+            period_index=100,
+            confirmed_period_index=120,
+            window_t_ns=1,
+            probability=0.9,
+            probabilities={"qrnn": 0.9},
+            source="qrnn",
+            debounce_windows=3,
+            threshold_on={"qrnn": 0.6},
+            threshold_off={"qrnn": 0.55},
+            rule="test",
+        )
+        got = []
+        deadline = time.monotonic() + 20
+        try:
+            while not got and time.monotonic() < deadline:  # until the peers have met
+                pub.put(b"not a message")
+                pub.put(m.encode(alert))
+                got = [a for a in [client.get(timeout=0.2)] if a is not None]
+            assert got, "the peers did not meet"
+            pub.put(m.encode(alert))
+            for a in client:  # the iterator form
+                got.append(a)
+                if a.seq == 1:
+                    break
+                pub.put(m.encode(alert.model_copy(update={"seq": 1})))
+        finally:
+            client.close()
+        assert got[0] == alert and got[-1].seq == 1, got
+        assert client.rejected >= 1, (client.received, client.rejected)
