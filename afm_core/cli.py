@@ -212,6 +212,22 @@ def _cmd_bench_stream(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_pipeline(args: argparse.Namespace) -> int:
+    import shlex
+
+    from afm_core.bench_pipeline import bench_pipeline
+
+    out = bench_pipeline(
+        seconds=args.seconds,
+        thin=args.thin,
+        sample_rate_hz=args.sample_rate,
+        chunk=args.chunk,
+        inference=shlex.split(args.inference),
+    )
+    print(json.dumps(out, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="afm",
@@ -353,6 +369,32 @@ def build_parser() -> argparse.ArgumentParser:
         "--chunk", type=int, default=262144, help="samples a chunk (default: %(default)s)"
     )
     bst.set_defaults(func=_cmd_bench_stream)
+    bp = bench_sub.add_parser(
+        "pipeline",
+        help="raw chunk -> flags latency and analysed windows/s, three services at real time",
+        description="fpga_sim -> featurizer -> inference over Zenoh at real-time pace: "
+        "latency from a raw chunk's publish time to its Modes message at a subscriber "
+        "(p50/p99), analysed windows/s; targets p99 <= 10 ms and >= 1000 windows/s.",
+    )
+    bp.add_argument(
+        "--seconds", type=float, default=8.0, help="seconds of signal (default: %(default)s)"
+    )
+    bp.add_argument(
+        "--thin", type=int, default=100, help="featurizer: one window every THIN periods"
+    )
+    bp.add_argument(
+        "--sample-rate", type=float, default=250e6, help="ADC rate, Hz (default: %(default)s)"
+    )
+    bp.add_argument(
+        "--chunk", type=int, default=262144, help="samples a chunk (default: %(default)s)"
+    )
+    bp.add_argument(
+        "--inference",
+        default="",
+        metavar="ARGS",
+        help="extra flags for the inference service, quoted: '--batch 64 --model m.ts'",
+    )
+    bp.set_defaults(func=_cmd_bench_pipeline)
     bm = bench_sub.add_parser(
         "model",
         help="QRNN windows/s for the default and paper sizes beside an LSTM and matmul GFLOP/s",
@@ -397,9 +439,11 @@ def build_parser() -> argparse.ArgumentParser:
 #: Services runnable as ``afm NAME ...`` (each also as ``python -m services.MODULE``);
 #: their own parsers take the rest of the command line.
 SERVICES = {
-    "up": ("services.up", "the live pipeline on an embedded Zenoh network: fpga-sim -> featurizer"),
+    "up": ("services.up", "the live pipeline on one Zenoh network: fpga-sim to inference"),
     "fpga-sim": ("services.fpga_sim", "the simulated FPGA: raw chunks, truth, control"),
     "featurizer": ("services.featurizer", "ring-buffer featurizer: periods and windows"),
+    "inference": ("services.inference", "QRNN inference: forecasts, mode flags, alerts"),
+    "alerts": ("services.alerts", "print mode alerts as JSON lines (a controller's view)"),
     "record": ("services.recorder", "record afm/<instrument>/** to rotating MCAP files"),
     "replay": ("replay.play", "republish an MCAP recording with its original timing"),
 }

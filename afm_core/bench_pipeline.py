@@ -1,0 +1,226 @@
+"""``afm bench pipeline``: the live loop end to end, fpga_sim -> featurizer -> inference,
+three processes over Zenoh on loopback at real-time pace, measured from a fourth peer.
+
+Latency of an analysed window: from its raw chunk's publish time (the chunk's ``t_ns``)
+to the arrival, at the measuring peer, of the Modes message that holds its flags; split
+at the windows message's publish time (``source_t_ns``) into the featurizer's part
+(raw -> windows published) and the inference's (windows published -> flags arrived: the
+queue, the micro-batch wait, the model, the publish). All four processes share one
+clock (one host). The measuring peer subscribes to the raw stream to learn each chunk's
+publish time, which costs it a copy of every chunk (reported as ``raw_mb_per_s``).
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.bench import machine
+from afm_core.transport import Session, TransportConfig
+
+REALTIME_SPS = 250e6
+F0_HZ = 166e3
+
+
+def _endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def commands(
+    ep: str,
+    seconds: float,
+    thin: int,
+    sample_rate_hz: float,
+    chunk: int,
+    inference: list[str],
+) -> dict[str, list[str]]:
+    """fpga_sim (idle, real-time pace, a forward-and-backward sweep across the tapping
+    branch lasting ``seconds``), featurizer and inference, all on ``ep``."""
+    steps = 20  # 164.3 .. 176.3 kHz in 600 Hz steps, each way: the onset and the jump
+    dwell = seconds / (2 * steps)
+    py = [sys.executable, "-m"]
+    quiet = ["--log-level", "WARNING"]
+    return {
+        "fpga_sim": [
+            *py,
+            "services.fpga_sim",
+            "-l",
+            ep,
+            "--idle",
+            "--pace",
+            "realtime",
+            "--repeats",
+            "1",
+            "-q",
+            "--chunk",
+            str(chunk),
+            "--sample-rate",
+            str(sample_rate_hz),
+            "--start-hz",
+            "164300",
+            "--stop-hz",
+            "176300",
+            "--step-hz",
+            "600",
+            "--dwell",
+            str(dwell),
+            *quiet,
+        ],
+        "featurizer": [*py, "services.featurizer", "-e", ep, "--thin", str(thin), *quiet],
+        "inference": [*py, "services.inference", "-e", ep, *inference, *quiet],
+    }
+
+
+def bench_pipeline(
+    seconds: float = 8.0,
+    thin: int = 100,
+    sample_rate_hz: float = REALTIME_SPS,
+    chunk: int = 262144,
+    inference: list[str] | None = None,
+) -> dict:
+    """One run; returns what was measured (see the module doc)."""
+    inference = inference or []
+    ep = _endpoint()
+    cmds = commands(ep, seconds, thin, sample_rate_hz, chunk, inference)
+    procs = {name: subprocess.Popen(cmd, stdout=subprocess.DEVNULL) for name, cmd in cmds.items()}
+    lock = threading.Lock()
+    raw_t: dict[tuple[str, int], int] = {}
+    lat_total: list[np.ndarray] = []
+    lat_inf: list[np.ndarray] = []
+    seen: dict = {"status": {}, "stop": None, "raw_bytes": 0, "windows": 0, "first": None}
+
+    def on(key: str, payload: bytes) -> None:
+        arrived = time.time_ns()
+        _, name = keys.name_of(key)
+        if name == keys.RAW:
+            # the header alone: the samples are not needed here
+            msg = m.decode(payload).msg
+            with lock:
+                raw_t[(msg.run_id, msg.seq)] = msg.t_ns
+                seen["raw_bytes"] += len(payload)
+            return
+        msg = m.decode(payload).msg
+        with lock:
+            if name == keys.MODES:
+                t_raw = [raw_t.get((msg.run_id, s)) for s in msg.raw_seq]
+                ok = [i for i, t in enumerate(t_raw) if t is not None]
+                lat_total.append(np.array([arrived - t_raw[i] for i in ok], np.int64))
+                lat_inf.append(arrived - np.asarray(msg.source_t_ns, np.int64))
+                seen["windows"] += msg.n_windows
+                seen["last"] = time.perf_counter()
+                if seen["first"] is None:
+                    seen["first"] = (seen["last"], seen["windows"])
+            elif name.startswith("status/"):
+                seen["status"][msg.service] = msg
+            elif name == keys.RUN_STOP:
+                seen["stop"] = msg
+
+    try:
+        with Session(TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"])) as session:
+            for name in (keys.RAW, keys.MODES, keys.RUN_STOP, "status/*"):
+                session.subscribe(keys.key(keys.DEFAULT_INSTRUMENT, name), on)
+            deadline = time.monotonic() + 120
+            while len(seen["status"]) < 3 and time.monotonic() < deadline:
+                for name, p in procs.items():
+                    if p.poll() is not None:
+                        raise RuntimeError(f"{name} exited with {p.returncode} before the run")
+                time.sleep(0.05)
+            t0 = time.perf_counter()
+            session.query(
+                keys.key(keys.DEFAULT_INSTRUMENT, keys.CONTROL),
+                json.dumps({"command": "start"}).encode(),
+            )
+            deadline = time.monotonic() + 10 * seconds + 60
+            while time.monotonic() < deadline and seen["stop"] is None:
+                time.sleep(0.05)
+            run_s = time.perf_counter() - t0
+            # drain: every window the featurizer published analysed or dropped
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                with lock:
+                    st = seen["status"]
+                    z, i = st["featurizer"].counters, st["inference"].counters
+                done = i.get("windows_analysed", 0) + i.get("dropped", 0)
+                if z.get("windows_out", 0) and done >= z["windows_out"]:
+                    break
+                time.sleep(0.1)
+            time.sleep(1.2)  # one more status beat carries the final counters
+            with lock:
+                st = dict(seen["status"])
+                stop = seen["stop"]
+    finally:
+        for p in procs.values():
+            p.terminate()
+            p.wait(timeout=20)
+    total = np.concatenate(lat_total) / 1e6 if lat_total else np.zeros(0)
+    inf = np.concatenate(lat_inf) / 1e6 if lat_inf else np.zeros(0)
+    z, i, f = (st[s].counters for s in ("featurizer", "inference", "fpga_sim"))
+    samples = stop.samples if stop else 0
+    analysed = i.get("windows_analysed", 0)
+    batches = max(i.get("batches", 1), 1)
+
+    def pct(a: np.ndarray) -> dict:
+        if not a.size:
+            return {}
+        p50, p99, top = np.percentile(a, [50, 99, 100])
+        return {"p50_ms": round(p50, 3), "p99_ms": round(p99, 3), "max_ms": round(top, 3)}
+
+    sustained = (
+        (seen["windows"] - seen["first"][1]) / (seen["last"] - seen["first"][0])
+        if seen["first"] and seen["last"] > seen["first"][0]
+        else 0.0
+    )
+    return {
+        "benchmark": "pipeline",
+        "config": {
+            "sample_rate_hz": sample_rate_hz,
+            "chunk_samples": chunk,
+            "thin": thin,
+            "inference_args": inference,
+            "signal_seconds": seconds,
+        },
+        "realtime_fraction": round(sample_rate_hz / REALTIME_SPS, 3),
+        "fpga_ratio_to_its_rate": round(samples / run_s / sample_rate_hz, 3) if run_s else 0,
+        "windows_published": z.get("windows_out", 0),
+        "windows_analysed": analysed,
+        "windows_dropped": i.get("dropped", 0),
+        "windows_rejected": i.get("rejected", 0),
+        "analysed_windows_per_s": round(sustained, 1),
+        "latency_raw_to_modes": pct(total),
+        "latency_windows_to_modes": pct(inf),
+        "latency_raw_to_windows_p50_ms": round(float(np.median(total)) - float(np.median(inf)), 3)
+        if total.size
+        else None,
+        "windows_with_latency": int(total.size),
+        "featurizer_gaps": z.get("gaps", 0),
+        # where the inference's time went, per batch
+        "inference_batches": batches,
+        "inference_windows_per_batch": round(analysed / batches, 2),
+        "inference_model_ms_per_batch": round(i.get("model_us", 0) / 1e3 / batches, 3),
+        "inference_publish_ms_per_batch": round(i.get("publish_us", 0) / 1e3 / batches, 3),
+        "featurizer_process_ms_per_chunk": round(
+            z.get("process_us", 0) / 1e3 / max(z.get("chunks_in", 1), 1), 3
+        ),
+        "fpga_generate_ms_per_chunk": round(
+            f.get("generate_us", 0) / 1e3 / max(f.get("raw_published", 1), 1), 3
+        ),
+        "chunk_ms_of_signal": round(chunk / sample_rate_hz * 1e3, 3),
+        "raw_mb_per_s_copied_by_the_measuring_peer": round(seen["raw_bytes"] / run_s / 1e6, 1)
+        if run_s
+        else 0,
+        "targets": {"p99_ms": 10.0, "analysed_windows_per_s": 1000.0},
+        "meets_targets": bool(total.size)
+        and float(np.percentile(total, 99)) <= 10.0
+        and sustained >= 1000.0,
+        "machine": machine(),
+    }
