@@ -25,7 +25,9 @@ class Tap:
     """A test-side peer that keeps every payload of afm/<instrument>/**, bytes as
     received, per key in arrival order."""
 
-    def __init__(self, endpoint: str, instrument: str = "sim0", listen: bool = False) -> None:
+    def __init__(
+        self, endpoint: str, instrument: str = "sim0", listen: bool = False, name: str = "**"
+    ) -> None:
         cfg = (
             TransportConfig(listen=[endpoint])
             if listen
@@ -35,7 +37,7 @@ class Tap:
         self.lock = threading.Lock()
         self.by_key: dict[str, list[bytes]] = defaultdict(list)
         self.arrivals: list[tuple[str, bytes, int]] = []
-        self.session.subscribe(keys.everything(instrument), self._on)
+        self.session.subscribe(keys.key(instrument, name), self._on)
 
     def _on(self, key: str, payload: bytes) -> None:
         with self.lock:
@@ -156,63 +158,55 @@ def test_a_live_run_is_recorded_byte_for_byte(live) -> None:
         assert stop(procs[name]) == 0
 
 
-#: a replayed message arrives within this of its original spacing (÷ rate), counted from
-#: the first message. Measured on a busy 2-core machine (load 4): median ~0.01 s, max
-#: 0.02-0.27 s, the max being one stall (the first raw chunk, which pays Zenoh's lazy
-#: shared-memory setup, or the scheduler) that the schedule then catches up on.
-REPLAY_MEDIAN_TOLERANCE_S = 0.05
-REPLAY_P95_TOLERANCE_S = 0.1
-REPLAY_MAX_TOLERANCE_S = 0.5
+#: a replayed message arrives within these of its original spacing (÷ rate), counted from
+#: the first message, over a recording of several seconds. Measured on this 2-core
+#: machine: quiet, max 0.015-0.026 s; with other work at load 6-10, single stalls of up
+#: to 0.72 s and a spread (p95) up to 0.21 s. Replay at rate 2 or max would be seconds off.
+REPLAY_LAG_TOLERANCE_S = 0.5
+REPLAY_SPREAD_P95_S = 0.3
+REPLAY_MAX_TOLERANCE_S = 1.0
 
 
+def _replayed(rec: mcap_io.Record) -> bool:
+    """A message of the replay, not the second recorder's own status: payloads keep
+    the instrument that recorded them."""
+    return _not_status(rec.topic) or json.loads(rec.data)["instrument"] == "sim0"
+
+
+@pytest.mark.slow  # replays the whole recording (~6 s of status beats) in real time
 def test_replay_into_a_second_recorder_gives_the_same_messages_in_order(live) -> None:
     tap, procs, tmp = live
     _run_to_the_end(tap)
     assert stop(procs["recorder"]) == 0
     out, _ = procs["recorder"].communicate()
     (path,) = json.loads(out.strip().splitlines()[-1])["paths"]
-    original = [r for r in mcap_io.read_messages(path) if _not_status(r.topic)]
+    original = list(mcap_io.read_messages(path))
 
     ep2 = free_endpoint()
-    tap2 = Tap(ep2, instrument="sim0-replay", listen=True)
+    # the test listens to the second recorder's status only: the recorder is then the one
+    # subscriber whose matching the replay waits for before its first message
+    tap2 = Tap(ep2, instrument="sim0-replay", listen=True, name="status/recorder")
     rec2 = start([*RECORDER, "-e", ep2, "-i", "sim0-replay", "--out", str(tmp / "rec2")])
     try:
         assert tap2.wait_for(lambda t: t.status("recorder", "sim0-replay"), 30)
         rate = 1.0
         play = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "afm_core.cli",
-                "replay",
-                path,
-                "-e",
-                ep2,
-                "--rate",
-                str(rate),
-                "--topics",
-                "raw",
-                "periods",
-                "windows",
-                "truth",
-                "run/*",
-            ],
+            [sys.executable, "-m", "afm_core.cli", "replay", path, "-e", ep2, "--rate", "1"],
             capture_output=True,
             text=True,
             timeout=120,
         )
         assert play.returncode == 0, play.stderr
-        assert json.loads(play.stdout)["published"] == len(original)
         n = len(original)
-        assert tap2.wait_for(
-            lambda t: sum(len(v) for k, v in t.by_key.items() if _not_status(k)) >= n, 30
-        )
-        # the recorder got them at the same time as the tap; two more beats of its status
-        # say it is past them (SIGTERM then writes whatever is still buffered)
-        beats = len(tap2.by_key[keys.status("sim0-replay", "recorder")])
-        assert tap2.wait_for(
-            lambda t: len(t.by_key[keys.status("sim0-replay", "recorder")]) >= beats + 2, 10
-        )
+        assert json.loads(play.stdout)["published"] == n
+
+        def taken_in(t: Tap) -> int:
+            """Messages the recorder received, less its own beats (the one with seq k
+            comes after k of them)."""
+            st = t.status("recorder", "sim0-replay")
+            return st["counters"]["received"] - st["seq"] if st else 0
+
+        assert tap2.wait_for(lambda t: taken_in(t) >= n, 30), (taken_in(tap2), n)
         assert stop(rec2) == 0
         out2, _ = rec2.communicate()
     finally:
@@ -220,24 +214,27 @@ def test_replay_into_a_second_recorder_gives_the_same_messages_in_order(live) ->
         if rec2.poll() is None:
             rec2.kill()
     (path2,) = json.loads(out2.strip().splitlines()[-1])["paths"]
-    again = [r for r in mcap_io.read_messages(path2) if _not_status(r.topic)]
+    again = [r for r in mcap_io.read_messages(path2) if _replayed(r)]
     # the same messages in the same order, on the replay instrument's keys, bytes unchanged
     assert [r.data for r in again] == [r.data for r in original]
     assert [r.topic for r in again] == [
         r.topic.replace("afm/sim0/", "afm/sim0-replay/", 1) for r in original
     ]
-    # and with the original spacing, divided by the rate
+    # and with the original spacing (divided by the rate): a median lag, the spread
+    # about it, and the worst single message
     t0, u0 = original[0].log_time, again[0].log_time
     errors = [
-        abs((b.log_time - u0) - (a.log_time - t0) / rate) / 1e9
+        ((b.log_time - u0) - (a.log_time - t0) / rate) / 1e9
         for a, b in zip(original, again, strict=True)
     ]
-    ranked = sorted(errors)
-    assert ranked[len(ranked) // 2] <= REPLAY_MEDIAN_TOLERANCE_S, errors
-    assert ranked[int(0.95 * len(ranked))] <= REPLAY_P95_TOLERANCE_S, errors
-    assert ranked[-1] <= REPLAY_MAX_TOLERANCE_S, errors
-    span = (original[-1].log_time - t0) / 1e9 / rate
-    assert span > 0.05  # the run took real time: the check above means something
+    lag = sorted(errors)[len(errors) // 2]
+    spread = sorted(abs(e - lag) for e in errors)
+    p95 = spread[int(0.95 * len(spread))]
+    assert abs(lag) <= REPLAY_LAG_TOLERANCE_S, errors
+    assert p95 <= REPLAY_SPREAD_P95_S, errors
+    assert max(map(abs, errors)) <= REPLAY_MAX_TOLERANCE_S, errors
+    span = (original[-1].log_time - t0) / 1e9
+    assert span > 3  # seconds of recording: the timing checks above mean something
 
 
 @pytest.mark.parametrize("live", [["--dwell", "0.04"]], indirect=True)  # a longer run
