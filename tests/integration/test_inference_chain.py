@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 import sys
 import time
 
@@ -105,10 +106,16 @@ def _transitions(truth: list[m.Truth]) -> tuple[float, float]:
 
 #: another model for the whole-chain test (a development checkout before the shipped one)
 CHAIN_MODEL = os.environ.get("AFM_CHAIN_MODEL")
-CHAIN_ARGS = ["--source-mode2", "harmonic", *(["--model", CHAIN_MODEL] if CHAIN_MODEL else [])]
+# pace max outruns the model: a queue that holds the whole sweep, so that no window drops
+CHAIN_ARGS = [
+    "--source-mode2",
+    "harmonic",
+    "--queue",
+    "100000",
+    *(["--model", CHAIN_MODEL] if CHAIN_MODEL else []),
+]
 
 
-@pytest.mark.slow
 @pytest.mark.skipif(
     not (CHAIN_MODEL or DEFAULT_MODEL.exists()), reason="the shipped model is not in the tree"
 )
@@ -272,3 +279,35 @@ def test_alert_client_iterates_alerts_and_counts_garbage() -> None:
             client.close()
         assert got[0] == alert and got[-1].seq == 1, got
         assert client.rejected >= 1, (client.received, client.rejected)
+
+
+@pytest.mark.slow
+def test_bench_pipeline_prints_its_measurements(small_model) -> None:
+    """afm bench pipeline, briefly: JSON with latencies of every analysed window."""
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "afm_core.cli",
+            "bench",
+            "pipeline",
+            "--seconds",
+            "1",
+            "--thin",
+            "1000",
+            "--sample-rate",
+            "25e6",
+            "--inference",
+            f"--model {small_model} --forecast-every 0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)
+    assert got["windows_published"] > 100 and got["windows_analysed"] > 0
+    assert got["windows_with_latency"] == got["windows_analysed"]
+    lat = got["latency_raw_to_modes"]
+    assert 0 < lat["p50_ms"] <= lat["p99_ms"] <= lat["max_ms"]
+    assert got["latency_windows_to_modes"]["p50_ms"] <= lat["p50_ms"]
