@@ -22,7 +22,8 @@ Bad input is a counted rejection with a reason, never a crash: an undecodable pa
 infinity (``nan``), periods that go backwards (``out_of_order``). A new run or a gap
 resets the debouncers (a mode that was active is cleared, cause ``run_change`` or
 ``gap``). A gap is a missing windows message (seq), a jump of more than
-``max_gap_periods`` between analysed windows (the queue dropped many), or samples
+``max_gap_periods`` between analysed windows (0.3 s by default: the queue dropped far
+more than its own length), or samples
 missing between two windows (the featurizer restarted after lost raw chunks: the start
 samples no longer match the period count at the drive frequency).
 """
@@ -96,9 +97,12 @@ class InferenceConfig(BaseModel):
         str | None, Field(description="Alert source of mode 2: a flag source or 'both'")
     ] = None
     source_mode3: Annotated[str | None, Field(description="Alert source of mode 3")] = None
+    # Large enough that the queue's own drops under overload (a few hundred windows of
+    # 100 periods) do not reset the debouncers and make the alerts flap (seen at 1000:
+    # mode 2 cleared and re-raised every few seconds by afm up on this machine).
     max_gap_periods: Annotated[
         int, Field(description="More periods than this between analysed windows is a gap", ge=1)
-    ] = 1000
+    ] = 50_000
     latency_samples: Annotated[
         int, Field(description="Latencies kept for the percentiles", ge=1)
     ] = 10000

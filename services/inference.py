@@ -204,9 +204,10 @@ def build_parser() -> argparse.ArgumentParser:
     for mode in (2, 3):
         p.add_argument(
             f"--source-mode{mode}",
-            choices=["qrnn", "qrnn_unit", "harmonic", "ptp", "both"],
-            help=f"what mode {mode}'s alerts follow; both = qrnn and harmonic agree "
-            "(default: the model's choice)",
+            metavar="SOURCE",
+            help=f"what mode {mode}'s alerts follow: a flag source of the model (qrnn, "
+            "qrnn_mean, qrnn_unit, harmonic, ptp) or both (qrnn and harmonic agree); "
+            "default: the model's choice",
         )
     p.add_argument(
         "--slow-ms",

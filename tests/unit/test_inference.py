@@ -185,6 +185,13 @@ def test_the_queue_drops_its_oldest_windows_and_counts_them(node_of) -> None:
     assert [w.period_index for w in node.queue] == [70, 80, 90, 100, 110]
     out = by_key(node.step(0))
     assert out[keys.MODES][0][0].period_index == [70, 80, 90, 100, 110]
+    # its own drops are no gap (the state outlives an overload) ...
+    assert node.counters["resets_gap"] == 0
+    # ... unless they leave more than max_gap_periods between analysed windows
+    node = node_of(batch=8, max_gap_periods=15)
+    node.process_payload(windows_payload(0, [0, 10, 40]), 0)
+    node.step(0)
+    assert node.counters["gaps_periods"] == 1 and node.counters["resets_gap"] == 1
 
 
 # --- rejections ----------------------------------------------------------------------
