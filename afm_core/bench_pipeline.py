@@ -144,14 +144,16 @@ def bench_pipeline(
             while time.monotonic() < deadline and seen["stop"] is None:
                 time.sleep(0.05)
             run_s = time.perf_counter() - t0
-            # drain: every window the featurizer published analysed or dropped
+            # drain: every chunk featurized, every window analysed or dropped (statuses
+            # are once a second: the featurizer's count must be one from after the run)
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline:
                 with lock:
                     st = seen["status"]
                     z, i = st["featurizer"].counters, st["inference"].counters
+                    stop = seen["stop"]
                 done = i.get("windows_analysed", 0) + i.get("dropped", 0)
-                if z.get("windows_out", 0) and done >= z["windows_out"]:
+                if stop and z.get("chunks_ok", 0) == stop.chunks and done == z["windows_out"]:
                     break
                 time.sleep(0.1)
             time.sleep(1.2)  # one more status beat carries the final counters

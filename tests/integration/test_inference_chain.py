@@ -60,13 +60,32 @@ class Chain:
         self.listener = Listener(ep)
         self.truth: list[m.Truth] = []
         self.modes: list[m.Modes] = []
-        for name in (keys.TRUTH, keys.MODES):
+        self.run_stop: m.RunStop | None = None
+        for name in (keys.TRUTH, keys.MODES, keys.RUN_STOP):
             self.listener.session.subscribe(keys.key("sim0", name), self._on)
 
     def _on(self, key: str, payload: bytes) -> None:
         msg = m.decode(payload).msg
         with self.listener.lock:
-            (self.truth if isinstance(msg, m.Truth) else self.modes).append(msg)
+            if isinstance(msg, m.RunStop):
+                self.run_stop = msg
+            else:
+                (self.truth if isinstance(msg, m.Truth) else self.modes).append(msg)
+
+    def drained(self, timeout: float = 30) -> bool:
+        """Wait until the featurizer has taken every chunk of the run and inference every
+        window the featurizer published (analysed or dropped): statuses come once a
+        second, so a featurizer count alone may be one from before its last chunks."""
+
+        def done(s) -> bool:
+            z, i = s.statuses["featurizer"].counters, s.statuses["inference"].counters
+            return (
+                self.run_stop is not None
+                and z.get("chunks_ok", 0) == self.run_stop.chunks
+                and i.get("windows_analysed", 0) + i.get("dropped", 0) == z["windows_out"] > 0
+            )
+
+        return self.listener.wait_for(done, timeout)
 
     def ready(self, timeout: float = 90) -> bool:
         services = {"fpga_sim", "featurizer", "inference"}
@@ -125,15 +144,7 @@ def test_mode2_alerts_match_the_truth_across_the_onset(chain) -> None:
     assert chain.ready(), "services did not come up"
     assert chain.listener.control(command="start").ok
     assert chain.listener.stopped.wait(60)
-    # every window the featurizer published has been analysed
-    assert chain.listener.wait_for(
-        lambda s: (
-            s.statuses["inference"].counters.get("windows_analysed", 0)
-            >= s.statuses["featurizer"].counters.get("windows_out", 1)
-            > 0
-        ),
-        30,
-    )
+    assert chain.drained()
     assert stop(chain.procs["inference"]) == 0  # SIGTERM: exits 0 (clearing nothing active)
     chain.procs["alerts"].terminate()
     out, _ = chain.procs["alerts"].communicate(timeout=20)
@@ -191,13 +202,7 @@ def test_overload_drops_the_oldest_windows_and_keeps_latency_bounded(small_model
         assert c.listener.control(command="start").ok
         assert c.listener.stopped.wait(60)
 
-        def drained(s) -> bool:
-            got = s.statuses["inference"].counters
-            published = s.statuses["featurizer"].counters.get("windows_out", 0)
-            done = got.get("windows_analysed", 0) + got.get("dropped", 0)
-            return published > 0 and got.get("windows_in", 0) >= published == done
-
-        assert c.listener.wait_for(drained, 30)
+        assert c.drained()
         st = c.listener.statuses["inference"]
         counters = st.counters
         assert counters["dropped"] > 0
