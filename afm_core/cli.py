@@ -8,6 +8,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
 
 from afm_core.config import ConfigError, layered
 
@@ -154,6 +155,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             over[name] = getattr(args, name)
     if args.y:
         over["y_values"] = tuple(args.y)
+    if args.noisy_targets:
+        over["clean_targets"] = False
     manifest = train(
         dataclasses.replace(p, **over),
         args.out,
@@ -161,6 +164,27 @@ def _cmd_train(args: argparse.Namespace) -> int:
         log=lambda line: print(line, file=sys.stderr),
     )
     print(json.dumps(manifest["metrics"], indent=2))
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from afm_core.model import evaluate as ev
+    from afm_core.model.predictor import DEFAULT_MODEL
+
+    cfg = ev.EvalConfig(noise_percent=tuple(args.noise), k_periods=args.k, seed=args.seed)
+    result = ev.run_eval(
+        args.models or [DEFAULT_MODEL],
+        args.out,
+        sweep_files=args.sweep or [],
+        cfg=cfg,
+        cache=None if args.no_cache else ev.cache_dir(),
+        progress=progress_bars(args.quiet),
+        log=lambda line: print(line, file=sys.stderr),
+        update_manifest=args.update_manifest,
+    )
+    print(
+        json.dumps({"card": result["card"], "default_sources": result["default_sources"]}, indent=1)
+    )
     return 0
 
 
@@ -323,8 +347,43 @@ def build_parser() -> argparse.ArgumentParser:
         help="raw u and u-dot, the residual after the fitted fundamental, or the change from "
         "this period to the next",
     )
+    tr.add_argument(
+        "--noisy-targets",
+        action="store_true",
+        help="train on noisy next periods (default: noise on the inputs, noise-free targets)",
+    )
     tr.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     tr.set_defaults(func=_cmd_train)
+    ev = sub.add_parser(
+        "eval",
+        help="score a model's forecasts and mode flags against the baselines on held-out sweeps",
+        description="Forecast skill against persistence and mode-flag F1/AUC of the QRNN probe, "
+        "its best single unit, the harmonic baseline and the peak-to-peak control, on "
+        "(a) held-out frequencies of dataset1, (b) dataset2, (c) another drive amplitude and "
+        "any --sweep file, at several noise levels, from one and from k periods; probes are "
+        "calibrated on training conditions only. Several MODELs (training seeds) give mean "
+        "and spread. Writes eval.json, card.md and figures to --out.",
+    )
+    ev.add_argument("models", nargs="*", metavar="MODEL", help="model.ts (default: shipped)")
+    ev.add_argument("--out", type=Path, default=Path("eval"), help="output folder")
+    ev.add_argument("--sweep", type=Path, action="append", help="a sweep .npz, repeatable")
+    ev.add_argument(
+        "--noise",
+        type=float,
+        nargs="+",
+        default=[0.0, 0.5, 2.0],
+        help="noise levels, percent of a one-gap sine's RMS (default: 0 0.5 2)",
+    )
+    ev.add_argument("--k", type=int, default=8, help="consecutive periods (default: 8)")
+    ev.add_argument("--seed", type=int, default=0, help="noise seed")
+    ev.add_argument("--no-cache", action="store_true", help="re-simulate the built-in sweeps")
+    ev.add_argument(
+        "--update-manifest",
+        action="store_true",
+        help="write the model card and the default alert sources into each model's manifest",
+    )
+    ev.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    ev.set_defaults(func=_cmd_eval)
     sc = sub.add_parser(
         "schemas",
         help="write the JSON Schema of every message (afm_core/schemas/ by default)",

@@ -1,0 +1,64 @@
+"""The default model shipped inside the package: loadable alone, small, calibrated, and
+its flags right on a fresh simulated sweep."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from afm_core.model import flags as fl
+from afm_core.model.evaluate import steady_windows
+from afm_core.model.predictor import Predictor
+from afm_core.model.shipped import DEFAULT_MODEL, default_points
+from afm_core.sim.params import preset
+from afm_core.sim.sweep import run_sweep, sweep_omegas
+from afm_core.sim.truth import ModeRule
+
+
+@pytest.fixture(scope="module")
+def pred() -> Predictor:
+    return Predictor.load()
+
+
+def test_shipped_artifact_is_small_and_loads_with_torch_alone() -> None:
+    size = DEFAULT_MODEL.stat().st_size + DEFAULT_MODEL.with_suffix(".json").stat().st_size
+    assert size < 5e6
+    code = (
+        "import sys, torch; m = torch.jit.load(sys.argv[1]); "
+        "x = torch.zeros(1, m.points, m.input_size); y, c, s = m(x, None); "
+        "print(m.points, tuple(y.shape))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(DEFAULT_MODEL)], capture_output=True, text=True, check=True
+    )
+    n = default_points()
+    assert out.stdout.split()[0] == str(n)
+
+
+def test_manifest_carries_calibrated_flags_and_its_card(pred) -> None:
+    m = pred.manifest
+    fset = fl.FlagSet.from_dict(m["flags"])
+    assert set(fset.probes) == {2, 3}
+    assert all(set(p) == set(fl.SOURCES) for p in fset.probes.values())
+    assert set(fset.default_source.values()) <= {"qrnn", "harmonic"}
+    assert "RMS(q2)/RMS(q1)" in fset.rule
+    assert m["points_per_period"] == default_points()
+    pred.check_stream(default_points(), ["u_nm", "udot_nm_per_s"])
+
+
+def test_flags_follow_mode_two_across_a_fresh_sweep(pred) -> None:
+    """dataset1, y = 0.0063, forward: mode 2 grows towards the end of the tapping branch
+    (RMS(q2)/RMS(q1) 2.6e-3 at Omega 1 to 8.5e-2 at 1.055)."""
+    r = run_sweep(preset("dataset1"), sweep_omegas(0.99, 1.055, 0.005), "forward", pred.points)
+    active = ModeRule().active(r.rms_q)[:, 0]
+    assert not active[0] and active[-1]
+    x = steady_windows(r)
+    feats = fl.window_features(x, pred(x).cells)
+    fset = fl.FlagSet.from_dict(pred.manifest["flags"])
+    flags = fset.flags(fset.probabilities(feats))
+    for src in ("harmonic", fset.default_source[2]):
+        agree = np.mean(flags[2][src] == active)
+        assert agree >= 0.85, (src, flags[2][src], active)
