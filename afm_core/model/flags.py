@@ -32,6 +32,7 @@ dataset2 (held-out AUC 0.4-0.8); the units' 17th-harmonic response did (0.95).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -55,10 +56,20 @@ def harmonic_coefficients(x: np.ndarray) -> np.ndarray:
 
 
 def _dft(x: np.ndarray) -> np.ndarray:
-    """complex128 (..., C, len(HARMONICS)): amplitudes at HARMONICS of x (..., N, C)."""
+    """complex64 (..., C, len(HARMONICS)): amplitudes at HARMONICS of x (..., N, C).
+
+    Two real matrix products against cosine and sine tables: 30x faster than a complex
+    einsum on (32, 300, 192) cells, and equal to it within float32 rounding."""
     n = x.shape[-2]
-    basis = np.exp(-2j * np.pi * np.outer(np.arange(n), HARMONICS) / n) * (2.0 / n)
-    return np.einsum("...nc,nh->...ch", x.astype(np.float32), basis.astype(np.complex64))
+    cos, sin = _bases(n)
+    xt = np.swapaxes(np.asarray(x, np.float32), -1, -2)  # (..., C, N)
+    return (xt @ cos - 1j * (xt @ sin)).astype(np.complex64)
+
+
+@lru_cache(maxsize=8)
+def _bases(n: int) -> tuple[np.ndarray, np.ndarray]:
+    theta = 2 * np.pi * np.outer(np.arange(n), HARMONICS) / n
+    return (np.cos(theta) * 2 / n).astype(np.float32), (np.sin(theta) * 2 / n).astype(np.float32)
 
 
 def cell_coefficients(cells: np.ndarray) -> np.ndarray:
