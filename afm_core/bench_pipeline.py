@@ -81,6 +81,61 @@ def commands(
     }
 
 
+def rss_mb(pid: int) -> float | None:
+    """Resident memory of a process, MB (None once it has gone)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+class RssWatch:
+    """Resident memory of every service, sampled every ``every`` s from the start of the
+    run: the first and last samples, the peak, and the slope of a line through them."""
+
+    def __init__(self, procs: dict[str, subprocess.Popen], every: float = 5.0) -> None:
+        self.procs, self.every = procs, every
+        self.samples: dict[str, list[tuple[float, float]]] = {n: [] for n in procs}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> None:
+        self.t0 = time.monotonic()
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            now = time.monotonic() - self.t0
+            for name, p in self.procs.items():
+                r = rss_mb(p.pid)
+                if r is not None:
+                    self.samples[name].append((now, r))
+            if self._stop.wait(self.every):
+                return
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self._thread.join()
+        out = {}
+        for name, s in self.samples.items():
+            if not s:
+                continue
+            t, r = np.array(s).T
+            slope = float(np.polyfit(t, r, 1)[0]) * 60 if len(s) > 2 else 0.0
+            out[name] = {
+                "start_mb": round(r[0], 1),
+                "end_mb": round(r[-1], 1),
+                "max_mb": round(r.max(), 1),
+                "mb_per_min": round(slope, 2),
+            }
+        out["total_end_mb"] = round(sum(v["end_mb"] for v in out.values()), 1)
+        return out
+
+
 def bench_pipeline(
     seconds: float = 8.0,
     thin: int = 100,
@@ -136,6 +191,8 @@ def bench_pipeline(
                         raise RuntimeError(f"{name} exited with {p.returncode} before the run")
                 time.sleep(0.05)
             t0 = time.perf_counter()
+            rss = RssWatch(procs, every=min(5.0, max(seconds / 20, 0.5)))
+            rss.start()
             session.query(
                 keys.key(keys.DEFAULT_INSTRUMENT, keys.CONTROL),
                 json.dumps({"command": "start"}).encode(),
@@ -156,6 +213,7 @@ def bench_pipeline(
                 if stop and z.get("chunks_ok", 0) == stop.chunks and done == z["windows_out"]:
                     break
                 time.sleep(0.1)
+            memory = rss.stop()
             time.sleep(1.2)  # one more status beat carries the final counters
             with lock:
                 st = dict(seen["status"])
@@ -220,7 +278,8 @@ def bench_pipeline(
         "raw_mb_per_s_copied_by_the_measuring_peer": round(seen["raw_bytes"] / run_s / 1e6, 1)
         if run_s
         else 0,
-        "targets": {"p99_ms": 10.0, "analysed_windows_per_s": 1000.0},
+        "resident_memory": memory,
+        "targets": {"p99_ms": 10.0, "analysed_windows_per_s": 1000.0, "total_rss_mb": 2000.0},
         "meets_targets": bool(total.size)
         and float(np.percentile(total, 99)) <= 10.0
         and sustained >= 1000.0,

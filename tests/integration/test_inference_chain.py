@@ -316,3 +316,9 @@ def test_bench_pipeline_prints_its_measurements(small_model) -> None:
     lat = got["latency_raw_to_modes"]
     assert 0 < lat["p50_ms"] <= lat["p99_ms"] <= lat["max_ms"]
     assert got["latency_windows_to_modes"]["p50_ms"] <= lat["p50_ms"]
+    mem = got["resident_memory"]
+    for service in ("fpga_sim", "featurizer", "inference"):
+        assert 20 < mem[service]["start_mb"] <= mem[service]["max_mb"] < 2000, mem
+    assert mem["total_end_mb"] == pytest.approx(
+        sum(mem[s]["end_mb"] for s in ("fpga_sim", "featurizer", "inference")), abs=0.2
+    )
