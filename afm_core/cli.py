@@ -242,7 +242,7 @@ def _cmd_bench_pipeline(args: argparse.Namespace) -> int:
     from afm_core.bench_pipeline import bench_pipeline
 
     out = bench_pipeline(
-        seconds=args.seconds,
+        seconds=args.soak or args.seconds,
         thin=args.thin,
         sample_rate_hz=args.sample_rate,
         chunk=args.chunk,
@@ -437,6 +437,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bp.add_argument(
         "--seconds", type=float, default=8.0, help="seconds of signal (default: %(default)s)"
+    )
+    bp.add_argument(
+        "--soak",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="a long run (e.g. 600): resident memory of every service at start and end, "
+        "its peak and slope (reported on every run)",
     )
     bp.add_argument(
         "--thin", type=int, default=100, help="featurizer: one window every THIN periods"
