@@ -81,25 +81,33 @@ def commands(
     }
 
 
-def rss_mb(pid: int) -> float | None:
-    """Resident memory of a process, MB (None once it has gone)."""
+def memory_mb(pid: int) -> dict[str, float] | None:
+    """Memory of a process, MB: ``rss`` (resident), ``pss`` (proportional: shared pages
+    divided among the processes that map them, so that the services' sum does not count
+    Zenoh's shared-memory pool once per process) and ``anon`` (private heap). None once
+    the process has gone."""
+    out: dict[str, float] = {}
     try:
-        with open(f"/proc/{pid}/status") as f:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
+                key = line.split(":")[0]
+                if key in ("Rss", "Pss", "Anonymous"):
+                    out[{"Rss": "rss", "Pss": "pss", "Anonymous": "anon"}[key]] = (
+                        int(line.split()[1]) / 1024
+                    )
     except OSError:
         return None
-    return None
+    return out or None
 
 
 class RssWatch:
-    """Resident memory of every service, sampled every ``every`` s from the start of the
-    run: the first and last samples, the peak, and the slope of a line through them."""
+    """Memory of every service, sampled every ``every`` s from the start of the run: at
+    the start, after a warm-up (the first 10 % of the run, when pools and buffers fill),
+    at the end, the peak, and the slope after the warm-up (a leak shows there)."""
 
     def __init__(self, procs: dict[str, subprocess.Popen], every: float = 5.0) -> None:
         self.procs, self.every = procs, every
-        self.samples: dict[str, list[tuple[float, float]]] = {n: [] for n in procs}
+        self.samples: dict[str, list[tuple[float, dict[str, float]]]] = {n: [] for n in procs}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -111,7 +119,7 @@ class RssWatch:
         while True:
             now = time.monotonic() - self.t0
             for name, p in self.procs.items():
-                r = rss_mb(p.pid)
+                r = memory_mb(p.pid)
                 if r is not None:
                     self.samples[name].append((now, r))
             if self._stop.wait(self.every):
@@ -120,19 +128,31 @@ class RssWatch:
     def stop(self) -> dict:
         self._stop.set()
         self._thread.join()
-        out = {}
+        out: dict = {}
         for name, s in self.samples.items():
             if not s:
                 continue
-            t, r = np.array(s).T
-            slope = float(np.polyfit(t, r, 1)[0]) * 60 if len(s) > 2 else 0.0
-            out[name] = {
-                "start_mb": round(r[0], 1),
-                "end_mb": round(r[-1], 1),
-                "max_mb": round(r.max(), 1),
-                "mb_per_min": round(slope, 2),
-            }
-        out["total_end_mb"] = round(sum(v["end_mb"] for v in out.values()), 1)
+            t = np.array([x[0] for x in s])
+            warm = int(np.searchsorted(t, 0.1 * t[-1]))
+            row: dict = {}
+            for kind in ("rss", "pss", "anon"):
+                r = np.array([x[1].get(kind, np.nan) for x in s])
+                late = slice(warm, None)
+                slope = float(np.polyfit(t[late], r[late], 1)[0]) * 60 if len(t[late]) > 2 else 0.0
+                row[kind] = {
+                    "start_mb": round(r[0], 1),
+                    "after_warmup_mb": round(r[warm], 1),
+                    "end_mb": round(r[-1], 1),
+                    "max_mb": round(np.nanmax(r), 1),
+                    "mb_per_min_after_warmup": round(slope, 2),
+                }
+            out[name] = row
+        names = list(out)
+        out["total_pss_end_mb"] = round(sum(out[n]["pss"]["end_mb"] for n in names), 1)
+        out["total_rss_end_mb"] = round(sum(out[n]["rss"]["end_mb"] for n in names), 1)
+        out["seconds_sampled"] = round(
+            max((s[-1][0] for s in self.samples.values() if s), default=0.0), 1
+        )
         return out
 
 
@@ -279,7 +299,7 @@ def bench_pipeline(
         if run_s
         else 0,
         "resident_memory": memory,
-        "targets": {"p99_ms": 10.0, "analysed_windows_per_s": 1000.0, "total_rss_mb": 2000.0},
+        "targets": {"p99_ms": 10.0, "analysed_windows_per_s": 1000.0, "total_pss_mb": 2000.0},
         "meets_targets": bool(total.size)
         and float(np.percentile(total, 99)) <= 10.0
         and sustained >= 1000.0,

@@ -318,7 +318,9 @@ def test_bench_pipeline_prints_its_measurements(small_model) -> None:
     assert got["latency_windows_to_modes"]["p50_ms"] <= lat["p50_ms"]
     mem = got["resident_memory"]
     for service in ("fpga_sim", "featurizer", "inference"):
-        assert 20 < mem[service]["start_mb"] <= mem[service]["max_mb"] < 2000, mem
-    assert mem["total_end_mb"] == pytest.approx(
-        sum(mem[s]["end_mb"] for s in ("fpga_sim", "featurizer", "inference")), abs=0.2
+        rss = mem[service]["rss"]
+        assert 20 < rss["start_mb"] <= rss["max_mb"] < 2000, mem
+        assert 0 < mem[service]["pss"]["end_mb"] <= rss["end_mb"] + 1, mem
+    assert mem["total_pss_end_mb"] == pytest.approx(
+        sum(mem[s]["pss"]["end_mb"] for s in ("fpga_sim", "featurizer", "inference")), abs=0.2
     )
