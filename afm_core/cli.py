@@ -512,6 +512,7 @@ SERVICES = {
     "inference": ("services.inference", "QRNN inference: forecasts, mode flags, alerts"),
     "alerts": ("services.alerts", "print mode alerts as JSON lines (a controller's view)"),
     "record": ("services.recorder", "record afm/<instrument>/** to rotating MCAP files"),
+    "router": ("services.router", "a Zenoh router for machines without zenohd (scale-out)"),
     "replay": ("replay.play", "republish an MCAP recording with its original timing"),
 }
 

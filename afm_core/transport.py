@@ -3,7 +3,8 @@
 Defaults: peer mode, multicast scouting off, explicit endpoints on loopback. The
 instrument side (fpga_sim) listens on ``DEFAULT_ENDPOINT``; every other service connects
 to it (and listens on an ephemeral loopback port of its own, so the peers gossip each
-other's addresses and mesh directly). ``mode="client"`` connects to a router instead.
+other's addresses and mesh directly). ``mode="client"`` connects to a router instead;
+``mode="router"`` is one (``afm router``, for machines without zenohd).
 
 Everything a recorder takes and nothing may lose goes RELIABLE with congestion control
 BLOCK: under load a publisher waits rather than drops (the default DROP loses
@@ -31,6 +32,8 @@ log = logging.getLogger(__name__)
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 EPHEMERAL_ENDPOINT = "tcp/127.0.0.1:0"
+#: what Zenoh raises when a session cannot open (an endpoint in use, no router to reach)
+TransportError = zenoh.ZError
 
 
 class TransportConfig(BaseModel):
@@ -134,6 +137,10 @@ class Session:
     @property
     def zid(self) -> str:
         return str(self._z.zid())
+
+    def connected(self) -> dict[str, str]:
+        """The sessions this one has a transport with: zid -> "client", "peer" or "router"."""
+        return {str(t.zid): str(t.whatami).lower() for t in self._z.info.transports()}
 
     def publisher(self, key: str, reliable: bool = True) -> Publisher:
         """RELIABLE + BLOCK by default; ``reliable=False`` is best effort with DROP."""

@@ -1,0 +1,158 @@
+"""router: a Zenoh router from Python, for machines without zenohd.
+
+    python -m services.router --help     (or: afm router --help)
+
+Several machines join one ModeWatch network through a router: each service runs with
+``-m client -e tcp/ROUTER_HOST:7447`` (or as a peer connected to it). This service is that
+router, in the project's own environment; the official ``zenohd`` (docker/compose.yaml)
+does the same job. It listens on ``-l`` (repeatable), may connect to other routers with
+``-e``, logs every session that comes and goes, and publishes its Status once a second
+on ``afm/<instrument>/status/router`` with the connected sessions as gauges.
+SIGINT/SIGTERM: close the session, exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections import Counter
+
+from afm_core import keys
+from afm_core.transport import DEFAULT_ENDPOINT, Session, TransportConfig, TransportError
+from services._runner import StatusBeat, Stopper, setup_logging
+
+log = logging.getLogger("afm.router")
+SERVICE = "router"
+KINDS = ("client", "peer", "router")
+
+
+class SessionWatch:
+    """Who is connected, from the router's transports; counts arrivals and departures."""
+
+    def __init__(self) -> None:
+        self.current: dict[str, str] = {}
+        self.counters: Counter[str] = Counter()
+
+    def update(self, now: dict[str, str]) -> tuple[dict[str, str], dict[str, str]]:
+        """Replace the current set with ``now``; returns (joined, left), zid -> kind."""
+        joined = {z: k for z, k in now.items() if z not in self.current}
+        left = {z: k for z, k in self.current.items() if z not in now}
+        self.current = dict(now)
+        self.counters["sessions_joined"] += len(joined)
+        self.counters["sessions_left"] += len(left)
+        return joined, left
+
+    def gauges(self) -> dict[str, float]:
+        kinds = Counter(self.current.values())
+        out = {f"{k}s": float(kinds.get(k, 0)) for k in KINDS}
+        out["sessions"] = float(len(self.current))
+        return out
+
+
+def main(transport: TransportConfig, instrument: str, interval: float = 1.0) -> int:
+    stopper = Stopper()
+    watch = SessionWatch()
+    with Session(transport) as session:
+        log.info("router %s listening on %s", session.zid, ", ".join(transport.listen))
+        beat = StatusBeat(
+            session,
+            instrument,
+            SERVICE,
+            lambda: watch.counters,
+            lambda: "running",
+            gauges=watch.gauges,
+        ).start()
+        try:
+            while not stopper.stopped:
+                joined, left = watch.update(session.connected())
+                for z, k in joined.items():
+                    log.info("%s %s connected", k, z)
+                for z, k in left.items():
+                    log.info("%s %s left", k, z)
+                if joined or left:
+                    g = watch.gauges()
+                    log.info(
+                        "sessions: %d (%s)",
+                        g["sessions"],
+                        ", ".join(f"{int(g[k + 's'])} {k}s" for k in KINDS),
+                    )
+                stopper.wait(interval)
+        finally:
+            beat.stop()
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="afm router",
+        description="A Zenoh router (a Python session in router mode) for machines without "
+        "zenohd: services on other hosts connect to it with -m client -e tcp/HOST:PORT.",
+    )
+    g = p.add_argument_group("zenoh")
+    g.add_argument(
+        "-l",
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on, repeatable (default: {DEFAULT_ENDPOINT}; "
+        "tcp/0.0.0.0:7447 for other machines)",
+    )
+    g.add_argument(
+        "-e",
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another router to connect to, repeatable (default: none)",
+    )
+    g.add_argument(
+        "-c",
+        "--config",
+        dest="zenoh_config",
+        metavar="FILE.json5",
+        help="Zenoh configuration file, applied before these flags",
+    )
+    g.add_argument(
+        "--multicast-scouting",
+        dest="multicast",
+        action="store_true",
+        default=False,
+        help="multicast scouting on (LANs that allow it; default off)",
+    )
+    g.add_argument(
+        "-i",
+        "--instrument",
+        default=keys.DEFAULT_INSTRUMENT,
+        help="instrument whose status key the router beats on (default: %(default)s)",
+    )
+    g.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+def cli(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        keys.check_instrument(args.instrument)
+        transport = TransportConfig(
+            mode="router",
+            connect=args.connect,
+            listen=args.listen or [DEFAULT_ENDPOINT],
+            config_file=args.zenoh_config,
+            multicast_scouting=args.multicast,
+            shm_pool_mib=None,  # a router forwards; it allocates no pool of its own
+        )
+    except ValueError as exc:
+        print(f"router: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return main(transport, args.instrument)
+    except TransportError as exc:  # the endpoint is refused (in use, bad address)
+        print(f"router: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,268 @@
+"""Scale-out through a router: `afm router`, services in client mode, the link cut.
+
+Everything here runs as plain processes on loopback; the namespace test also puts the
+emulator and the featurizer in two network namespaces joined only through the router.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+
+import pytest
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.transport import Session, TransportConfig
+
+PY = sys.executable
+#: a slow, paced stream (25 MS/s, 380 chunks/s): two shared cores keep up with it, so a
+#: gap can only come from the fault, not from back-pressure
+STREAM = [
+    "--pace",
+    "realtime",
+    "--sample-rate",
+    "25e6",
+    "--chunk",
+    "65536",
+    "--start-hz",
+    "165000",
+    "--stop-hz",
+    "167000",
+    "--step-hz",
+    "500",
+    "--dwell",
+    "0.5",
+    "--repeats",
+    "0",
+    "-q",
+]
+UP_S = 120  # start-up under load (imports, numba, the sweep table) has taken 25 s here
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_port(host: str, port: int, timeout: float = 60) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection((host, port), 0.2).close()
+            return
+        except OSError:
+            time.sleep(0.1)
+    raise AssertionError(f"nothing listening on {host}:{port} after {timeout} s")
+
+
+def spawn(cmd: list[str], prefix: list[str] = ()) -> subprocess.Popen:
+    """Stderr to a file (``p.log``): a pipe nobody reads would block a chatty process."""
+    log = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 (closed with the process)
+    p = subprocess.Popen([*prefix, *cmd], stdout=subprocess.DEVNULL, stderr=log, text=True)
+    p.log = log
+    return p
+
+
+def router_cmd(*listen: str) -> list[str]:
+    return [PY, "-m", "services.router", *(a for ep in listen for a in ("-l", ep))]
+
+
+def client_cmds(endpoint: str) -> dict[str, list[str]]:
+    c = ["-m", "client", "-e", endpoint, "--log-level", "WARNING"]
+    return {
+        "fpga_sim": [PY, "-m", "services.fpga_sim", *c, *STREAM],
+        "featurizer": [PY, "-m", "services.featurizer", *c, "--thin", "10"],
+    }
+
+
+class Watcher:
+    """A client-mode test session: counts windows, keeps the latest Status of each service."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.session = Session(TransportConfig(mode="client", connect=[endpoint]))
+        self.lock = threading.Lock()
+        self.count: Counter[str] = Counter()
+        self.statuses: dict[str, m.Status] = {}
+        self.session.subscribe(keys.key("sim0", keys.WINDOWS), self._on)
+        self.session.subscribe(keys.key("sim0", "status/*"), self._on)
+
+    def _on(self, key: str, payload: bytes) -> None:
+        _, name = keys.name_of(key)
+        with self.lock:
+            self.count[name] += 1
+            if name.startswith("status/"):
+                st = m.decode(payload, expect=m.Status).msg
+                self.statuses[st.service] = st
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                if predicate(self):
+                    return True
+            time.sleep(0.05)
+        return False
+
+    def windows(self) -> int:
+        with self.lock:
+            return self.count[keys.WINDOWS]
+
+    def counter(self, service: str, name: str) -> int:
+        with self.lock:
+            st = self.statuses.get(service)
+            return st.counters.get(name, 0) if st else 0
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def stop_all(procs: dict[str, subprocess.Popen]) -> dict[str, int]:
+    codes = {}
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for name, p in procs.items():
+        try:
+            codes[name] = p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            codes[name] = p.wait()
+    return codes
+
+
+def errors(procs: dict[str, subprocess.Popen]) -> str:
+    out = []
+    for n, p in procs.items():
+        p.log.seek(0)
+        out.append(f"--- {n}\n{p.log.read()[-3000:]}")
+    return "\n".join(out)
+
+
+def flowing(w: Watcher, timeout: float) -> bool:
+    """Windows arrive and keep arriving (two reads 1 s apart, both growing)."""
+    if not w.wait_for(lambda s: s.count[keys.WINDOWS] > 0, timeout):
+        return False
+    n = w.windows()
+    return w.wait_for(lambda s: s.count[keys.WINDOWS] > n + 10, 30)
+
+
+@pytest.mark.slow
+def test_clients_through_router_survive_a_router_restart() -> None:
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    procs = {"router": spawn(router_cmd(ep))}
+    watcher = None
+    try:
+        wait_port("127.0.0.1", port)
+        for name, cmd in client_cmds(ep).items():
+            procs[name] = spawn(cmd)
+        watcher = Watcher(ep)
+        up = {"fpga_sim", "featurizer", "router"}
+        assert watcher.wait_for(lambda s: up <= set(s.statuses), UP_S), errors(procs)
+        # the router sees its three clients (the two services and this test)
+        assert watcher.wait_for(lambda s: s.statuses["router"].gauges.get("clients", 0) >= 3, 10), (
+            watcher.statuses["router"]
+        )
+        assert flowing(watcher, 60), "no windows through the router"
+        assert watcher.counter("featurizer", "gaps") == 0
+
+        # the link cut: the router dies (SIGKILL: no goodbye) and is away for 5 s
+        procs["router"].kill()
+        procs["router"].wait()
+        time.sleep(5.0)
+        during = watcher.windows()
+        procs["router"] = spawn(router_cmd(ep))  # the same port
+        wait_port("127.0.0.1", port)
+        # every client reconnects by itself; the featurizer counts the hole in the stream
+        assert watcher.wait_for(lambda s: s.count["status/router"] > 0, 30)
+        assert watcher.wait_for(
+            lambda s: s.statuses["featurizer"].counters.get("gaps", 0) >= 1, 60
+        ), errors(procs)
+        assert watcher.counter("featurizer", "samples_lost") > 0
+        assert watcher.wait_for(lambda s: s.count[keys.WINDOWS] > during + 50, 60)
+        for name in ("fpga_sim", "featurizer"):
+            assert procs[name].poll() is None, (name, errors(procs))
+    finally:
+        if watcher:
+            watcher.close()
+        codes = stop_all(procs)
+    assert codes == {"router": 0, "fpga_sim": 0, "featurizer": 0}, errors(procs)
+
+
+# --- two network namespaces, joined through the router on two veth pairs -----------------
+
+
+def _ip(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True)
+
+
+@pytest.fixture
+def namespaces():
+    """(ns_a, ns_b): the emulator's and the featurizer's network namespaces, each with a
+    veth pair to this (root) namespace: 10.77.1.1 <-> ns_a 10.77.1.2,
+    10.77.2.1 <-> ns_b 10.77.2.2. Skips where the machine refuses namespaces."""
+    if shutil.which("ip") is None:
+        pytest.skip("network namespaces: the ip command (iproute2) is not installed")
+    if os.geteuid() != 0:
+        pytest.skip("network namespaces: `ip netns add` needs root")
+    tag = f"{os.getpid() % 100000}"
+    made: list[str] = []
+    try:
+        for i, ns in ((1, f"mwa{tag}"), (2, f"mwb{tag}")):
+            r = _ip("netns", "add", ns)
+            if r.returncode:
+                pytest.skip(f"network namespaces refused: ip netns add: {r.stderr.strip()}")
+            made.append(ns)
+            host, peer = f"mwh{i}{tag}", f"mwp{i}{tag}"
+            steps = [
+                ("link", "add", host, "type", "veth", "peer", "name", peer),
+                ("link", "set", peer, "netns", ns),
+                ("addr", "add", f"10.77.{i}.1/24", "dev", host),
+                ("link", "set", host, "up"),
+                ("-n", ns, "addr", "add", f"10.77.{i}.2/24", "dev", peer),
+                ("-n", ns, "link", "set", peer, "up"),
+                ("-n", ns, "link", "set", "lo", "up"),
+            ]
+            for step in steps:
+                r = _ip(*step)
+                if r.returncode:
+                    pytest.skip(f"veth refused: ip {' '.join(step)}: {r.stderr.strip()}")
+        yield made[0], made[1]
+    finally:
+        for ns in made:  # deleting a namespace deletes its veth end, and so the pair
+            _ip("netns", "del", ns)
+
+
+@pytest.mark.slow
+def test_emulator_and_featurizer_in_two_namespaces_through_a_router(namespaces) -> None:
+    ns_a, ns_b = namespaces
+    port = free_port()
+    lo = f"tcp/127.0.0.1:{port}"
+    procs = {"router": spawn(router_cmd(lo, f"tcp/10.77.1.1:{port}", f"tcp/10.77.2.1:{port}"))}
+    watcher = None
+    try:
+        wait_port("127.0.0.1", port)
+        fpga = client_cmds(f"tcp/10.77.1.1:{port}")["fpga_sim"]
+        feat = client_cmds(f"tcp/10.77.2.1:{port}")["featurizer"]
+        procs["fpga_sim"] = spawn(fpga, ["ip", "netns", "exec", ns_a])
+        procs["featurizer"] = spawn(feat, ["ip", "netns", "exec", ns_b])
+        watcher = Watcher(lo)
+        up = {"fpga_sim", "featurizer"}
+        assert watcher.wait_for(lambda s: up <= set(s.statuses), UP_S), errors(procs)
+        assert flowing(watcher, 60), "no windows across the namespaces"
+        assert watcher.wait_for(lambda s: s.statuses["featurizer"].counters.get("chunks_ok"), 10)
+    finally:
+        if watcher:
+            watcher.close()
+        codes = stop_all(procs)
+    assert codes == {"router": 0, "fpga_sim": 0, "featurizer": 0}, errors(procs)
