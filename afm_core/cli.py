@@ -514,6 +514,11 @@ SERVICES = {
     "record": ("services.recorder", "record afm/<instrument>/** to rotating MCAP files"),
     "router": ("services.router", "a Zenoh router for machines without zenohd (scale-out)"),
     "replay": ("replay.play", "republish an MCAP recording with its original timing"),
+    "analyze": (
+        "replay.analyze",
+        "re-run featurizer and inference offline on a recording: flags, alerts, speed, "
+        "F1/AUC against truth, agreement with the live flags",
+    ),
 }
 
 
