@@ -519,6 +519,11 @@ SERVICES = {
         "re-run featurizer and inference offline on a recording: flags, alerts, speed, "
         "F1/AUC against truth, agreement with the live flags",
     ),
+    "report": (
+        "replay.report",
+        "figures of a recording as PNG and one HTML page: frequency response with flags, "
+        "orbits, hidden units, alert timeline",
+    ),
 }
 
 
