@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import subprocess
 import sys
 import threading
@@ -207,7 +208,12 @@ def main(args: argparse.Namespace) -> int:
         for k in failed:
             print(f"afm up: error: {k.name} {k.failed}; stopped everything", file=sys.stderr)
         return 1
-    bad = {n: c for n, c in codes.items() if c not in (0, None)}
+    # -SIGTERM: our own terminate reached a child still starting up, before its handler
+    # was installed (imports take seconds on a loaded machine): the stop we asked for
+    early = [n for n, c in codes.items() if c == -signal.SIGTERM]
+    if early:
+        log.info("stopped during start-up: %s", ", ".join(early))
+    bad = {n: c for n, c in codes.items() if c not in (0, None, -signal.SIGTERM)}
     if bad:
         log.error("children exited badly on stop: %s", bad)
         return 1
