@@ -17,6 +17,22 @@ from afm_core.transport import DEFAULT_ENDPOINT, EPHEMERAL_ENDPOINT, Session, Tr
 log = logging.getLogger("afm")
 
 
+class RejectLog:
+    """Logs the first few rejections of each reason, then every 1000th (all are counted
+    by the node; this only keeps the log readable)."""
+
+    def __init__(self, logger: logging.Logger, what: str, first: int = 5, every: int = 1000):
+        self.log, self.what = logger, what
+        self.first, self.every = first, every
+        self.seen: dict[str, int] = {}
+
+    def __call__(self, reason: str, detail: str) -> None:
+        n = self.seen.get(reason, 0) + 1
+        self.seen[reason] = n
+        if n <= self.first or n % self.every == 0:
+            self.log.warning("rejected %s (%s, #%d): %s", self.what, reason, n, detail)
+
+
 def add_transport_args(p: argparse.ArgumentParser, hub: bool = False) -> None:
     """The shared flags. ``hub``: this service listens on the default endpoint (the
     instrument side); the others connect to it."""

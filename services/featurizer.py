@@ -16,6 +16,7 @@ from afm_core.features.node import FeaturizerConfig, FeaturizerNode
 from afm_core.model.shipped import default_points
 from afm_core.transport import Session, TransportConfig
 from services._runner import (
+    RejectLog,
     StatusBeat,
     Stopper,
     add_transport_args,
@@ -25,20 +26,6 @@ from services._runner import (
 
 log = logging.getLogger("afm.featurizer")
 SERVICE = "featurizer"
-
-
-class RejectLog:
-    """Logs the first few rejections of each reason, then every 1000th (all are counted)."""
-
-    def __init__(self, first: int = 5, every: int = 1000) -> None:
-        self.first, self.every = first, every
-        self.seen: dict[str, int] = {}
-
-    def __call__(self, reason: str, detail: str) -> None:
-        n = self.seen.get(reason, 0) + 1
-        self.seen[reason] = n
-        if n <= self.first or n % self.every == 0:
-            log.warning("rejected chunk (%s, #%d): %s", reason, n, detail)
 
 
 def serve(
@@ -65,7 +52,7 @@ def serve(
 
 def main(config: FeaturizerConfig, instrument: str, transport: TransportConfig) -> int:
     stopper = Stopper()
-    node = FeaturizerNode(config, on_reject=RejectLog())
+    node = FeaturizerNode(config, on_reject=RejectLog(log, "chunk"))
     with Session(transport) as session:
         beat = StatusBeat(
             session,

@@ -19,6 +19,7 @@ from afm_core import messages as m
 from afm_core.inference import DebounceConfig, InferenceConfig, InferenceNode
 from afm_core.transport import Session, TransportConfig
 from services._runner import (
+    RejectLog,
     StatusBeat,
     Stopper,
     add_transport_args,
@@ -30,20 +31,6 @@ log = logging.getLogger("afm.inference")
 SERVICE = "inference"
 #: exit status when the stream's windows are not what the model reads
 EXIT_MISMATCH = 2
-
-
-class RejectLog:
-    """Logs the first few rejections of each reason, then every 1000th (all are counted)."""
-
-    def __init__(self, first: int = 5, every: int = 1000) -> None:
-        self.first, self.every = first, every
-        self.seen: dict[str, int] = {}
-
-    def __call__(self, reason: str, detail: str) -> None:
-        n = self.seen.get(reason, 0) + 1
-        self.seen[reason] = n
-        if n <= self.first or n % self.every == 0:
-            log.warning("rejected windows (%s, #%d): %s", reason, n, detail)
 
 
 class Receiver:
@@ -132,7 +119,7 @@ def main(
     stopper = Stopper()
     torch.set_num_threads(threads)
     try:
-        node = InferenceNode(config, on_reject=RejectLog())
+        node = InferenceNode(config, on_reject=RejectLog(log, "windows"))
     except (OSError, ValueError, RuntimeError) as exc:
         print(f"inference: error: cannot use the model: {exc}", file=sys.stderr)
         return 2
