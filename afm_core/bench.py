@@ -197,18 +197,15 @@ def _two_processes(plan, chunk: int, pace: str) -> dict:
     """fpga_sim -> featurizer over Zenoh for one run of ``plan``, measured from a third
     peer: throughput, loss, and where each service spent its time per chunk."""
     import json
-    import socket
     import subprocess
     import threading
 
     from afm_core import keys
     from afm_core import messages as m
-    from afm_core.transport import Session, TransportConfig
+    from afm_core.transport import Session, TransportConfig, free_endpoint
 
     fs = REALTIME_SPS
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    ep = free_endpoint()
     sweep = [
         "--start-hz",
         str(plan.start_hz),

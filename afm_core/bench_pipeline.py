@@ -13,7 +13,6 @@ publish time, which costs it a copy of every chunk (reported as ``raw_mb_per_s``
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -24,16 +23,10 @@ import numpy as np
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.bench import machine
-from afm_core.transport import Session, TransportConfig
+from afm_core.transport import Session, TransportConfig, free_endpoint
 
 REALTIME_SPS = 250e6
 F0_HZ = 166e3
-
-
-def _endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def commands(
@@ -165,7 +158,7 @@ def bench_pipeline(
 ) -> dict:
     """One run; returns what was measured (see the module doc)."""
     inference = inference or []
-    ep = _endpoint()
+    ep = free_endpoint()
     cmds = commands(ep, seconds, thin, sample_rate_hz, chunk, inference)
     procs = {name: subprocess.Popen(cmd, stdout=subprocess.DEVNULL) for name, cmd in cmds.items()}
     lock = threading.Lock()

@@ -32,6 +32,18 @@ log = logging.getLogger(__name__)
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 EPHEMERAL_ENDPOINT = "tcp/127.0.0.1:0"
+
+
+def free_endpoint() -> str:
+    """A loopback tcp endpoint on a port that was free a moment ago (for a listener that
+    others must be told about before it starts: benchmarks, tests)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
 #: what Zenoh raises when a session cannot open (an endpoint in use, no router to reach)
 TransportError = zenoh.ZError
 

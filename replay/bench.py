@@ -17,7 +17,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -109,18 +108,12 @@ def writer_rate(directory: Path, chunk: int, n_messages: int) -> dict:
     return {"bytes": size, "mb_per_s": round(size / seconds / 1e6, 1), "seconds": round(seconds, 3)}
 
 
-def _free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
 def recorder_rate(directory: Path, seconds: float, chunk: int) -> dict:
     """Publish ``seconds`` of 250 MS/s raw chunks to a recorder process; its rate and loss."""
-    from afm_core.transport import Session, TransportConfig
+    from afm_core.transport import Session, TransportConfig, free_endpoint
     from replay.mcap_io import summarize
 
-    ep = _free_endpoint()
+    ep = free_endpoint()
     out = directory / "rec"
     cmd = [
         sys.executable,

@@ -21,7 +21,7 @@ import pytest
 
 from afm_core import keys
 from afm_core import messages as m
-from afm_core.transport import Session, TransportConfig
+from afm_core.transport import Session, TransportConfig, free_endpoint
 
 PY = sys.executable
 #: a slow, paced stream (25 MS/s, 380 chunks/s): two shared cores keep up with it, so a
@@ -49,9 +49,7 @@ UP_S = 120  # start-up under load (imports, numba, the sweep table) has taken 25
 
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return int(free_endpoint().rsplit(":", 1)[1])
 
 
 def wait_port(host: str, port: int, timeout: float = 60) -> None:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import threading
 import time
@@ -16,15 +15,9 @@ import pytest
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.bench import stream_commands
-from afm_core.transport import QueryError, Session, TransportConfig
+from afm_core.transport import QueryError, Session, TransportConfig, free_endpoint
 
 SWEEP = ["--start-hz", "165000", "--stop-hz", "167000", "--step-hz", "500", "--dwell", "0.004"]
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 class Listener:
