@@ -170,6 +170,23 @@ def fundamental(x: np.ndarray) -> np.ndarray:
     return (mean + a * c + b * s).astype(np.float32)
 
 
+TARGETS = ("raw", "residual", "delta")
+
+
+def target_io(x: np.ndarray, target: str, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """(network input, what to add back to its output) for windows x [M, N, 2] under a
+    training target: raw (nothing), residual (the window's fitted fundamental, taken out
+    of the input and added back), delta (this period's first ``horizon`` points)."""
+    if target == "raw":
+        return x, np.zeros((x.shape[0], horizon, x.shape[2]), np.float32)
+    if target == "residual":
+        fit = fundamental(x)
+        return x - fit, fit[:, :horizon]
+    if target == "delta":  # the change from this period to the next: persistence is 0
+        return x, x[:, :horizon]
+    raise ValueError(f"target must be one of {', '.join(TARGETS)}, got {target!r}")
+
+
 @dataclass(frozen=True)
 class Normalisation:
     """Per-channel scale (and offset of u) the model sees: (x - offset) / scale."""

@@ -413,8 +413,13 @@ def default_sources(agg: dict, calibration: str = "geometries", tag: str = "nois
             s: float(np.nanmean([flags[c][mode][s]["f1"]["mean"] for c in unseen]))
             for s in ("qrnn", "harmonic")
         }
-        out[mode] = max(f1s, key=lambda s: (f1s[s], s == "qrnn"))
+        out[mode] = better_source(f1s)
     return out
+
+
+def better_source(f1s: dict[str, float]) -> str:
+    """The source with the higher held-out F1; the QRNN's on a tie."""
+    return max(f1s, key=lambda s: (f1s[s], s == "qrnn"))
 
 
 def ablation(agg: dict, k: int) -> list[dict]:
@@ -671,7 +676,7 @@ def calibrate_model(
             s: float(np.nanmean([held[c][str(mode)][s]["f1"] for c in held]))
             for s in ("qrnn", "harmonic")
         }
-        fset.default_source[mode] = max(f1s, key=lambda s: (f1s[s], s == "qrnn"))
+        fset.default_source[mode] = better_source(f1s)
         log(
             f"mode {mode}: held-out F1 qrnn {f1s['qrnn']:.2f}, harmonic {f1s['harmonic']:.2f} "
             f"-> alerts from {fset.default_source[mode]}"

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from afm_core.model import export
-from afm_core.model.data import Normalisation, fundamental
+from afm_core.model.data import Normalisation, target_io
 from afm_core.model.shipped import DEFAULT_MODEL
 
 
@@ -70,13 +70,7 @@ class Predictor:
 
     def _io(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(network input, what to add back to its denormalised output)."""
-        h = self.horizon
-        if self.target == "residual":
-            fit = fundamental(x)
-            return x - fit, fit[:, :h]
-        if self.target == "delta":
-            return x, x[:, :h]
-        return x, np.zeros((x.shape[0], h, x.shape[2]), np.float32)
+        return target_io(x, self.target, self.horizon)
 
     def __call__(self, x: np.ndarray, state: list[torch.Tensor] | None = None) -> Step:
         """Forecast after windows x float32 (B, N, 2) in nm and nm/s."""

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from afm_core.model import export
-from afm_core.model.data import Normalisation, Windows, from_sweep, fundamental
+from afm_core.model.data import Normalisation, Windows, from_sweep, target_io
 from afm_core.model.qrnn import QRNN, QRNNConfig
 from afm_core.sim.params import preset
 from afm_core.sim.sweep import run_sweep, sweep_omegas
@@ -108,15 +108,8 @@ def build_data(p: TrainPreset, progress: Callable[[str, int], Callable[[int], No
 
 def model_io(w: Windows, target: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(input, output, what to add back to a forecast) for the training target."""
-    if target == "raw":
-        return w.x, w.y, np.zeros_like(w.y)
-    h = w.y.shape[1]
-    if target == "residual":
-        fit = fundamental(w.x)
-        return w.x - fit, w.y - fit[:, :h], fit[:, :h]
-    if target == "delta":  # the change from this period to the next: persistence is 0
-        return w.x, w.y - w.x[:, :h], w.x[:, :h]
-    raise ValueError(f"target must be raw, residual or delta, got {target!r}")
+    xin, back = target_io(w.x, target, w.y.shape[1])
+    return xin, w.y - back, back
 
 
 def _tensors(x: np.ndarray, y: np.ndarray, norm: Normalisation, out_norm: Normalisation):
