@@ -285,11 +285,13 @@ def evaluate(
     calibration_sweeps: dict[str, dict[str, SweepResult]],
     log: Callable[[str], None] = print,
     progress: Callable[[str, int], Callable[[int], None] | None] = lambda label, n: None,
+    keep: dict[str, fl.FlagSet] | None = None,
 ) -> dict:
     """Flags (every calibration x noise x k) and forecast skill on every condition.
 
     calibration_sweeps: calibration name -> {sweep name: sweep}; a sweep shared by two
-    calibrations is featurised once per noise and k.
+    calibrations is featurised once per noise and k. keep: filled with the fitted flag
+    sets by tag (``noise0.5_k1_cal-geometries``), for the figures and the manifest.
     """
     rng = np.random.default_rng(cfg.seed)
     rule = cfg.rule
@@ -313,6 +315,8 @@ def evaluate(
                     calibration_data=cal_name,
                 )
                 tag = f"noise{pct:g}_k{k}_cal-{cal_name}"
+                if keep is not None:
+                    keep[tag] = fset
                 result["flags"][tag] = {n: flag_results(fset, t) for n, t in tests.items()}
                 result["calibrations"][tag] = {
                     "sweeps": list(sweeps),
@@ -711,10 +715,11 @@ def run_eval(
     for f in sweep_files:
         conds[Path(f).stem] = resample_sweep(SweepResult.load(f), points)
     cals = {name: sweeps_for(cs, points, 0, cache, progress) for name, cs in CALIBRATIONS.items()}
-    per_model = []
+    per_model, fitted = [], []
     for path, pred in zip(models, preds, strict=True):
         log(f"evaluating {path}")
-        per_model.append(evaluate(pred, cfg, conds, cals, log, progress))
+        fitted.append({})
+        per_model.append(evaluate(pred, cfg, conds, cals, log, progress, keep=fitted[-1]))
     agg = aggregate(per_model)
     result = {
         "models": [str(m) for m in models],
@@ -743,20 +748,22 @@ def run_eval(
         + ablation_markdown(result["ablation"])
         + "\n"
     )
-    first = preds[0]
-    fset = calibrate_flags(
-        first,
-        list(cals["geometries"].values()),
-        0.5 / 100 * ONE_GAP_RMS_NM,
-        1,
-        cfg.rule,
-        "geometries",
-        np.random.default_rng(cfg.seed),
-    )
-    figures = plot_all(first, fset, conds, out, 0.5 / 100 * ONE_GAP_RMS_NM)
+    # the manifest's calibration (one period, the training noise, several geometries):
+    # taken from the evaluation when it ran that case, fitted here otherwise
+    tag, noise_nm = "noise0.5_k1_cal-geometries", 0.5 / 100 * ONE_GAP_RMS_NM
+    rng = np.random.default_rng(cfg.seed)
+    sets = [
+        f.get(tag)
+        or calibrate_flags(
+            p, list(cals["geometries"].values()), noise_nm, 1, cfg.rule, "geometries", rng
+        )
+        for p, f in zip(preds, fitted, strict=True)
+    ]
+    first, fset = preds[0], sets[0]
+    figures = plot_all(first, fset, conds, out, noise_nm)
     log("wrote " + ", ".join(str(p) for p in [out / "eval.json", out / "card.md", *figures]))
     if update_manifest:
-        for path in models:
+        for path, flags in zip(models, sets, strict=True):
             module, manifest = export.load(path)
             manifest["card"] = {
                 "evaluated_with": [str(m) for m in models],
@@ -767,8 +774,7 @@ def run_eval(
                 "default_sources": result["default_sources"],
                 "ablation": result["ablation"],
             }
-            flags = calibrate_model(Predictor(module, manifest), cache, log=log)
-            flags["default_source"] = result["default_sources"]  # from every model's eval
-            manifest["flags"] = flags
+            flags.default_source = {int(m): s for m, s in result["default_sources"].items()}
+            manifest["flags"] = {**flags.to_dict(), "noise_percent": 0.5}
             export.save(module, path, manifest)
     return result
