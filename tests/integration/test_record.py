@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -249,7 +250,11 @@ def test_sigkill_mid_run_then_recover_keeps_everything_up_to_the_last_chunk(live
         return files[0].stat().st_size if files else 0
 
     assert tap.wait_for(lambda t: file_size(t) > 8e6, 30)
-    seen = file_size(tap)
+    # what the file held before the kill: its complete records (a chunk being written at
+    # that instant is not yet one; the file's size alone counted its torn half)
+    (live_file,) = (tmp / "rec").glob("*.mcap")
+    shutil.copyfile(live_file, tmp / "snapshot.mcap")
+    seen = mcap_io.recover(tmp / "snapshot.mcap", tmp / "snapshot-fixed.mcap").salvaged_bytes
     procs["recorder"].send_signal(signal.SIGKILL)
     procs["recorder"].wait(timeout=10)
     assert not tap.by_key.get(keys.key("sim0", keys.RUN_STOP)), "killed after the run"
