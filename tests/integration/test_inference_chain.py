@@ -274,6 +274,9 @@ def test_alert_client_iterates_alerts_and_counts_garbage() -> None:
                 pub.put(m.encode(alert))
                 got = [a for a in [client.get(timeout=0.2)] if a is not None]
             assert got, "the peers did not meet"
+            # Garbage now, after the peers have met: the earlier ones may have
+            # gone out before the subscription reached the publisher.
+            pub.put(b"not a message")
             pub.put(m.encode(alert))
             for a in client:  # the iterator form
                 got.append(a)
