@@ -500,7 +500,45 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("file", help="the damaged .mcap")
     rc.add_argument("-o", "--out", help="output (default: FILE.recovered.mcap)")
     rc.set_defaults(func=_cmd_mcap_recover)
+    sec_sub = _group(sub, "secure", "a secured network: TLS, users and access rules")
+    si = sec_sub.add_parser(
+        "init",
+        help="make a CA, the router's TLS certificate, passwords and Zenoh config files",
+        description="Writes into DIR: ca.pem, router.pem (+ keys), users.txt, router.json5 "
+        "(TLS listener, users, access rules: 'instrument' may do everything on afm/**, "
+        "'controller' may only subscribe to alerts and status, anyone else gets nothing), "
+        "instrument.json5 and controller.json5 for the clients. Secrets are mode 0600.",
+        epilog="Then: afm router -l tls/0.0.0.0:7447 -c DIR/router.json5 on the router host; "
+        "every service with -m client -e tls/HOST:7447 -c DIR/instrument.json5; a controller "
+        "with -c DIR/controller.json5. Or all on one machine: afm up --secure DIR.",
+    )
+    si.add_argument("dir", help="folder to write (made if missing)")
+    si.add_argument(
+        "--host",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="a name or address the router is reached by, repeatable; clients verify it "
+        "(default: localhost and 127.0.0.1)",
+    )
+    si.add_argument("--force", action="store_true", help="remake an existing one (new passwords)")
+    si.set_defaults(func=_cmd_secure_init)
     return parser
+
+
+def _cmd_secure_init(args) -> int:
+    from afm_core.security import DEFAULT_HOSTS, init_secure_dir
+
+    try:
+        sd = init_secure_dir(args.dir, tuple(args.host or DEFAULT_HOSTS), force=args.force)
+    except FileExistsError as exc:
+        print(f"afm secure init: error: {exc}", file=sys.stderr)
+        return 1
+    print(
+        f"wrote {sd.path}: router {sd.router_config.name}, clients instrument.json5, "
+        "controller.json5, CA ca.pem"
+    )
+    return 0
 
 
 #: Services runnable as ``afm NAME ...`` (each also as ``python -m services.MODULE``);

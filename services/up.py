@@ -19,9 +19,11 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from afm_core import keys
 from afm_core import messages as m
+from afm_core.security import SecureDir, init_secure_dir
 from afm_core.transport import DEFAULT_PORT, Session, TransportConfig
 from services._runner import Stopper, setup_logging
 
@@ -93,15 +95,41 @@ class Child:
             return self.proc.wait()
 
 
+def joins(args: argparse.Namespace, hub: bool = False) -> list[str]:
+    """How a child joins the network. Plain: peers on loopback, fpga_sim (``hub``)
+    listening on ``--port``. ``--secure``: clients of the router over TLS, as the
+    ``instrument`` user."""
+    if args.secure:
+        cfg = str(SecureDir(Path(args.secure)).client_config("instrument"))
+        return ["-m", "client", "-e", f"tls/localhost:{args.port}", "-c", cfg]
+    return ["-l" if hub else "-e", f"tcp/127.0.0.1:{args.port}"]
+
+
+def own_transport(args: argparse.Namespace) -> TransportConfig:
+    """The session ``afm up`` reads the services' status with."""
+    if args.secure:
+        cfg = str(SecureDir(Path(args.secure)).client_config("instrument"))
+        return TransportConfig(
+            mode="client", connect=[f"tls/localhost:{args.port}"], config_file=cfg
+        )
+    return TransportConfig(connect=[f"tcp/127.0.0.1:{args.port}"], listen=["tcp/127.0.0.1:0"])
+
+
+def router_child(args: argparse.Namespace) -> Child:
+    """The TLS router of ``--secure`` (its access rules are in the router config)."""
+    cfg = str(SecureDir(Path(args.secure)).router_config)
+    listen = f"tls/127.0.0.1:{args.port}"
+    argv = [sys.executable, "-m", "services.router", "-l", listen, "-c", cfg]
+    return Child("router", [*argv, "-i", args.instrument, "--log-level", args.log_level])
+
+
 def children(args: argparse.Namespace) -> list[Child]:
-    ep = f"tcp/127.0.0.1:{args.port}"
     common = ["-i", args.instrument, "--log-level", args.log_level]
     fpga = [
         sys.executable,
         "-m",
         "services.fpga_sim",
-        "-l",
-        ep,
+        *joins(args, hub=True),
         "--pace",
         args.pace,
         "-q",
@@ -111,16 +139,30 @@ def children(args: argparse.Namespace) -> list[Child]:
     ]
     if args.y is not None:
         fpga += ["--y", str(args.y)]
-    feat = [sys.executable, "-m", "services.featurizer", "-e", ep, *common]
+    feat = [sys.executable, "-m", "services.featurizer", *joins(args), *common]
     kids = [Child("fpga_sim", fpga), Child("featurizer", feat)]
     if args.model or (not args.no_inference and default_model_exists()):
-        inf = [sys.executable, "-m", "services.inference", "-e", ep, *common]
+        inf = [sys.executable, "-m", "services.inference", *joins(args), *common]
         if args.model:
             inf += ["--model", args.model]
         kids.append(Child("inference", inf))
     elif not args.no_inference:
         log.warning("no shipped model in this installation: inference not started (--model)")
     return kids
+
+
+def wait_listening(host: str, port: int, timeout: float, child: Child) -> bool:
+    """Whether something accepts TCP on host:port within ``timeout`` while ``child`` lives."""
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and child.proc and child.proc.poll() is None:
+        try:
+            socket.create_connection((host, port), 0.2).close()
+            return True
+        except OSError:
+            time.sleep(0.1)
+    return False
 
 
 def default_model_exists() -> bool:
@@ -180,16 +222,23 @@ def main(args: argparse.Namespace) -> int:
     stopper = Stopper()
     kids = children(args)
     if args.record:  # first to start, last to stop: it records the others' whole lives
-        rec = ["-m", "services.recorder", "-e", f"tcp/127.0.0.1:{args.port}", "--out"]
+        rec = [sys.executable, "-m", "services.recorder", *joins(args), "--out", args.record]
         common = ["-i", args.instrument, "--log-level", args.log_level]
-        kids.insert(0, Child("recorder", [sys.executable, *rec, args.record, *common]))
+        kids.insert(0, Child("recorder", [*rec, *common]))
+    if args.secure:  # the router before everything: the others are its clients
+        kids.insert(0, router_child(args))
+        kids[0].start()
+        if not wait_listening("127.0.0.1", args.port, 60.0, kids[0]):
+            print(f"afm up: error: the router did not listen on {args.port}", file=sys.stderr)
+            kids[0].stop()
+            return 1
     for k in kids:
-        k.start()
+        if k.proc is None:
+            k.start()
     status = StatusLine()
     failed: list[Child] = []
     t0 = time.monotonic()
-    ep = f"tcp/127.0.0.1:{args.port}"
-    with Session(TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"])) as session:
+    with Session(own_transport(args)) as session:
         session.subscribe(keys.key(args.instrument, "status/*"), status.on_status)
         while not stopper.stopped:
             now = time.monotonic()
@@ -244,6 +293,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="stop after this many seconds (default: run until Ctrl-C)",
     )
+    p.add_argument(
+        "--secure",
+        metavar="DIR",
+        help="run it secured: a TLS router on --port with user/password authentication and "
+        "access rules, every service its client as user 'instrument'; DIR holds the "
+        "certificates and passwords (made by `afm secure init DIR` if missing). A "
+        "controller joins with -m client -e tls/localhost:PORT -c DIR/controller.json5",
+    )
     p.add_argument("--model", metavar="PATH", help="inference model (default: the shipped one)")
     p.add_argument("--no-inference", action="store_true", help="do not start inference")
     p.add_argument(
@@ -273,6 +330,13 @@ def cli(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"afm up: error: {exc}", file=sys.stderr)
         return 2
+    if args.secure and not SecureDir(Path(args.secure)).exists():
+        try:
+            init_secure_dir(args.secure)
+        except (OSError, ValueError) as exc:
+            print(f"afm up: error: cannot make {args.secure}: {exc}", file=sys.stderr)
+            return 2
+        log.warning("made a new secured network in %s (certificates, passwords)", args.secure)
     return main(args)
 
 

@@ -1,0 +1,265 @@
+"""A secured ModeWatch network: TLS, user/password identities and access control, all
+Zenoh's own mechanisms, written as Zenoh config files.
+
+    afm secure init DIR        (or: afm up --secure DIR, which makes DIR when it is missing)
+
+``init_secure_dir`` writes into DIR:
+
+| file | what |
+|---|---|
+| ca.pem, ca-key.pem | a certificate authority made for this network (keep the key offline) |
+| router.pem, router-key.pem | the router's TLS certificate, signed by the CA, for ``hosts`` |
+| users.txt | ``user:password`` lines, read by the router only |
+| router.json5 | the router: TLS listener, the users, the access-control rules |
+| instrument.json5 | what every instrument service joins with (user ``instrument``) |
+| controller.json5 | what a controller joins with (user ``controller``) |
+
+Every file that holds a secret is mode 0600. Sessions join the router as clients on
+``tls/HOST:PORT`` with one of the two client files (``-m client -e tls/... -c FILE``).
+
+The rules (``access_rules``), default deny:
+- ``instrument`` may do everything on ``afm/**``: publish, subscribe, query, answer;
+- ``controller`` may subscribe to ``afm/*/alerts`` and ``afm/*/status/**`` and receive
+  them, nothing else: it cannot publish raw data, periods or windows, cannot query the
+  instrument's control queryable (a command and a state request share that key), and
+  cannot declare a queryable of its own;
+- any other session matches no subject and gets nothing.
+
+Certificates are made with ``cryptography`` (the reference Python binding of OpenSSL's
+primitives) rather than by shelling out to an ``openssl`` binary that slim images lack.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import ipaddress
+import json
+import os
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+from afm_core import keys
+
+ROLES = ("instrument", "controller")
+#: every message kind Zenoh's access control filters
+ALL_MESSAGES = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "liveliness_query",
+    "declare_liveliness_subscriber",
+]
+DEFAULT_HOSTS = ("localhost", "127.0.0.1")
+CERT_DAYS = 825  # the longest server-certificate lifetime common TLS clients accept
+
+
+@dataclass(frozen=True)
+class SecureDir:
+    """The files of one secured network (see the module docstring)."""
+
+    path: Path
+
+    @property
+    def ca(self) -> Path:
+        return self.path / "ca.pem"
+
+    @property
+    def router_config(self) -> Path:
+        return self.path / "router.json5"
+
+    def client_config(self, role: str) -> Path:
+        if role not in ROLES:
+            raise ValueError(f"role {role!r} is not one of {ROLES}")
+        return self.path / f"{role}.json5"
+
+    def exists(self) -> bool:
+        return all(
+            p.is_file() for p in (self.ca, self.router_config, *map(self.client_config, ROLES))
+        )
+
+
+def access_rules() -> dict:
+    """The ``access_control`` section of the router's config (see the module docstring)."""
+    prefix = keys.PREFIX
+    read = [f"{prefix}/*/{keys.ALERTS}", f"{prefix}/*/{keys.STATUS}/**"]
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [
+            {
+                "id": "instrument-all",
+                "messages": ALL_MESSAGES,
+                "flows": ["ingress", "egress"],
+                "permission": "allow",
+                "key_exprs": [f"{prefix}/**"],
+            },
+            {  # the controller declares its subscriptions (in) and receives samples (out)
+                "id": "controller-subscribe",
+                "messages": ["declare_subscriber"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": read,
+            },
+            {
+                "id": "controller-receive",
+                "messages": ["put", "delete"],
+                "flows": ["egress"],
+                "permission": "allow",
+                "key_exprs": read,
+            },
+        ],
+        "subjects": [
+            {"id": "instrument", "usernames": ["instrument"]},
+            {"id": "controller", "usernames": ["controller"]},
+        ],
+        "policies": [
+            {"id": "instrument", "rules": ["instrument-all"], "subjects": ["instrument"]},
+            {
+                "id": "controller",
+                "rules": ["controller-subscribe", "controller-receive"],
+                "subjects": ["controller"],
+            },
+        ],
+    }
+
+
+def _write(path: Path, text: str | bytes, secret: bool = False) -> None:
+    data = text.encode() if isinstance(text, str) else text
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if secret else 0o644)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.chmod(path, 0o600 if secret else 0o644)  # O_CREAT's mode is ignored for an old file
+
+
+def _json(obj: dict) -> str:
+    return json.dumps(obj, indent=2) + "\n"  # JSON is JSON5
+
+
+def _certificates(d: Path, hosts: tuple[str, ...]) -> None:
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    now = dt.datetime.now(dt.UTC)
+
+    def name(cn: str) -> x509.Name:
+        return x509.Name(
+            [
+                x509.NameAttribute(NameOID.ORGANIZATION_NAME, "ModeWatch network"),
+                x509.NameAttribute(NameOID.COMMON_NAME, cn),
+            ]
+        )
+
+    def pem_key(k) -> bytes:
+        return k.private_bytes(
+            serialization.Encoding.PEM,
+            serialization.PrivateFormat.PKCS8,
+            serialization.NoEncryption(),
+        )
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(name("ModeWatch CA"))
+        .issuer_name(name("ModeWatch CA"))
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=3650))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=False,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=True,
+                crl_sign=True,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), False)
+        .sign(ca_key, hashes.SHA256())
+    )
+
+    sans: list[x509.GeneralName] = []
+    for h in hosts:
+        try:
+            sans.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            sans.append(x509.DNSName(h))
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name("ModeWatch router"))
+        .issuer_name(ca.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=CERT_DAYS))
+        .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
+        .add_extension(
+            x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), False
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
+    pem = serialization.Encoding.PEM
+    _write(d / "ca.pem", ca.public_bytes(pem))
+    _write(d / "ca-key.pem", pem_key(ca_key), secret=True)
+    _write(d / "router.pem", cert.public_bytes(pem))
+    _write(d / "router-key.pem", pem_key(key), secret=True)
+
+
+def init_secure_dir(
+    path: str | Path, hosts: tuple[str, ...] = DEFAULT_HOSTS, force: bool = False
+) -> SecureDir:
+    """Make a secured network's CA, router certificate (valid for ``hosts``), passwords
+    and config files in ``path``. Refuses (FileExistsError) to overwrite one that exists
+    unless ``force``: new passwords would lock out every machine configured with the old."""
+    sd = SecureDir(Path(path))
+    if sd.exists() and not force:
+        raise FileExistsError(f"{sd.path} already holds a secured network (force to remake it)")
+    if not hosts:
+        raise ValueError("the router certificate needs at least one host name or address")
+    sd.path.mkdir(parents=True, exist_ok=True)
+    os.chmod(sd.path, 0o700)
+    d = sd.path.resolve()
+    _certificates(d, tuple(hosts))
+    passwords = {role: secrets.token_urlsafe(24) for role in ROLES}
+    _write(d / "users.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()), secret=True)
+    tls = {"root_ca_certificate": str(d / "ca.pem")}
+    router = {
+        "mode": "router",
+        "transport": {
+            "link": {
+                "tls": {
+                    **tls,
+                    "listen_certificate": str(d / "router.pem"),
+                    "listen_private_key": str(d / "router-key.pem"),
+                }
+            },
+            "auth": {"usrpwd": {"dictionary_file": str(d / "users.txt")}},
+        },
+        "access_control": access_rules(),
+    }
+    _write(sd.router_config, _json(router), secret=True)
+    for role, password in passwords.items():
+        client = {
+            "transport": {
+                "link": {"tls": {**tls, "verify_name_on_connect": True}},
+                "auth": {"usrpwd": {"user": role, "password": password}},
+            }
+        }
+        _write(sd.client_config(role), _json(client), secret=True)
+    return sd

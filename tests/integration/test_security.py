@@ -1,0 +1,233 @@
+"""A secured network: TLS on the router, user/password identities, access rules.
+
+Allowed and denied paths, each proved on a live router with the files `afm secure init`
+writes: the instrument identity does everything on afm/**; the controller receives alerts
+and status and nothing else, and what it publishes or asks reaches nobody; a session
+without the CA, without a user, or with a wrong password is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.security import init_secure_dir
+from afm_core.transport import Session, TransportConfig, TransportError, free_endpoint
+
+INSTRUMENT = "sim0"
+
+
+class Inbox:
+    """Every sample a session receives, by key, from any number of subscriptions."""
+
+    def __init__(self, session: Session, *key_exprs: str) -> None:
+        self.lock = threading.Lock()
+        self.got: dict[str, list[bytes]] = defaultdict(list)
+        for k in key_exprs:
+            session.subscribe(k, self._on)
+
+    def _on(self, key: str, payload: bytes) -> None:
+        with self.lock:
+            self.got[keys.name_of(key)[1]].append(bytes(payload))
+
+    def names(self) -> set[str]:
+        with self.lock:
+            return {k for k, v in self.got.items() if v}
+
+    def payloads(self, name: str) -> list[bytes]:
+        with self.lock:
+            return list(self.got[name])
+
+    def wait(self, predicate, timeout: float = 20.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate(self):
+                return True
+            time.sleep(0.05)
+        return False
+
+
+@pytest.fixture
+def secured(tmp_path):
+    """(secure dir, port, client factory) around a TLS router made from router.json5."""
+    sd = init_secure_dir(tmp_path / "net")
+    port = int(free_endpoint().rsplit(":", 1)[1])
+    router = Session(
+        TransportConfig(
+            mode="router",
+            listen=[f"tls/127.0.0.1:{port}"],
+            config_file=str(sd.router_config),
+            shm_pool_mib=None,
+        )
+    )
+    opened: list[Session] = []
+
+    def client(config: str | Path | None, endpoint: str | None = None) -> Session:
+        s = Session(
+            TransportConfig(
+                mode="client",
+                connect=[endpoint or f"tls/localhost:{port}"],
+                config_file=str(config) if config else None,
+            )
+        )
+        opened.append(s)
+        return s
+
+    try:
+        yield sd, port, client
+    finally:
+        for s in opened:
+            s.close()
+        router.close()
+
+
+def test_controller_reads_alerts_and_status_and_can_do_nothing_else(secured) -> None:
+    sd, _, client = secured
+    inst_a = client(sd.client_config("instrument"))  # the publishing services
+    inst_b = client(sd.client_config("instrument"))  # a consuming service
+    ctl = client(sd.client_config("controller"))
+    every = keys.everything(INSTRUMENT)
+    names = ("alerts", "status/featurizer", "raw", "periods", "windows", "modes", "control")
+    to_ctl = Inbox(ctl, *(keys.key(INSTRUMENT, n) for n in names))
+    to_b = Inbox(inst_b, every)
+    to_a = Inbox(inst_a, every)
+    inst_a.queryable(keys.key(INSTRUMENT, keys.CONTROL), lambda _: b'{"state": "running"}')
+
+    pubs = {n: inst_a.publisher(keys.key(INSTRUMENT, n)) for n in names[:-1]}
+    ctl_pubs = {n: ctl.publisher(keys.key(INSTRUMENT, n)) for n in ("raw", "periods", "alerts")}
+
+    # allowed: the instrument's samples reach the other instrument session and, for alerts
+    # and status only, the controller (published until the links and routes are up)
+    def published_and_read(inbox: Inbox) -> bool:
+        for p in pubs.values():
+            p.put(b"a")
+        return {"alerts", "status/featurizer"} <= inbox.names()
+
+    assert to_ctl.wait(published_and_read), to_ctl.names()
+    assert to_b.wait(lambda s: set(names[:-1]) <= s.names()), to_b.names()
+    # allowed: an instrument session's state query is answered
+    assert inst_b.query(keys.key(INSTRUMENT, keys.CONTROL), b"{}", timeout=5) == [
+        b'{"state": "running"}'
+    ]
+
+    # denied: whatever the controller publishes or asks reaches no instrument session
+    for p in ctl_pubs.values():
+        p.put(b"forged by the controller")
+    assert ctl.query(keys.key(INSTRUMENT, keys.CONTROL), b'{"command": "stop"}', timeout=3) == []
+    for p in pubs.values():  # a last round from the instrument: the links are still up
+        p.put(b"z")
+    assert to_b.wait(lambda s: b"z" in s.payloads("raw"))
+    time.sleep(0.5)
+    for inbox in (to_b, to_a):
+        assert all(b"forged by the controller" not in inbox.payloads(n) for n in names), inbox.got
+    # denied: the controller received none of raw, periods, windows, modes (the only
+    # samples of those names it holds are its own, delivered inside its own session)
+    for n in ("raw", "periods", "windows", "modes"):
+        assert set(to_ctl.payloads(n)) <= {b"forged by the controller"}, (n, to_ctl.payloads(n))
+    assert to_ctl.payloads("alerts").count(b"z") == 1
+
+
+def _variant(sd, tmp_path: Path, name: str, edit) -> Path:
+    cfg = json.loads(sd.client_config("controller").read_text())
+    edit(cfg)
+    path = tmp_path / f"{name}.json5"
+    path.write_text(json.dumps(cfg))
+    return path
+
+
+def test_sessions_without_the_right_credentials_are_refused(secured, tmp_path) -> None:
+    sd, port, client = secured
+
+    def no_user(c):
+        del c["transport"]["auth"]
+
+    def wrong_password(c):
+        c["transport"]["auth"]["usrpwd"]["password"] = "not-the-password"
+
+    def unknown_user(c):
+        c["transport"]["auth"]["usrpwd"]["user"] = "mallory"
+
+    def no_ca(c):
+        del c["transport"]["link"]
+
+    refused = {
+        "no user": _variant(sd, tmp_path, "no-user", no_user),
+        "wrong password": _variant(sd, tmp_path, "wrong", wrong_password),
+        "unknown user": _variant(sd, tmp_path, "unknown", unknown_user),
+        "the CA not trusted": _variant(sd, tmp_path, "no-ca", no_ca),
+    }
+    for why, cfg in refused.items():
+        with pytest.raises(TransportError):
+            client(cfg)
+            pytest.fail(f"a session with {why} was let in")
+    with pytest.raises(TransportError):  # plain tcp to the TLS port: no handshake
+        client(None, f"tcp/127.0.0.1:{port}")
+    assert client(sd.client_config("controller")).zid  # the real file still works
+
+
+@pytest.mark.slow
+def test_afm_up_secure_runs_the_pipeline_for_a_read_only_controller(tmp_path) -> None:
+    """`afm up --secure DIR`: makes DIR, runs every service as a TLS client of its own
+    router; a controller gets every service's status and no raw data."""
+    port = int(free_endpoint().rsplit(":", 1)[1])
+    net = tmp_path / "net"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "afm_core.cli", "up", "--secure", str(net), "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    sessions: list[Session] = []
+    try:
+        deadline = time.monotonic() + 60
+        while not (net / "controller.json5").is_file() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert (net / "controller.json5").is_file(), "afm up --secure made no secured network"
+        assert oct((net / "users.txt").stat().st_mode & 0o777) == "0o600"
+        ep = f"tls/localhost:{port}"
+
+        def join(role: str) -> Session:
+            cfg = str(net / f"{role}.json5")
+            for _ in range(600):  # the router is still starting
+                try:
+                    s = Session(TransportConfig(mode="client", connect=[ep], config_file=cfg))
+                    sessions.append(s)
+                    return s
+                except TransportError:
+                    time.sleep(0.1)
+            raise AssertionError(f"the {role} never joined {ep}")
+
+        ctl, inst = join("controller"), join("instrument")
+        to_ctl = Inbox(ctl, keys.key(INSTRUMENT, "status/*"), keys.key(INSTRUMENT, keys.RAW))
+        to_inst = Inbox(inst, keys.key(INSTRUMENT, keys.RAW))
+        services = {"status/fpga_sim", "status/featurizer", "status/router"}
+        assert to_ctl.wait(lambda s: services <= s.names(), 120), (to_ctl.names(), proc.poll())
+        assert to_inst.wait(lambda s: bool(s.payloads("raw")), 60)
+        st = m.decode(to_ctl.payloads("status/featurizer")[-1], expect=m.Status).msg
+        assert st.service == "featurizer"
+        assert to_ctl.payloads("raw") == [], "the controller received raw data"
+    finally:
+        for s in sessions:
+            s.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            _, err = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, err = proc.communicate()
+    assert proc.returncode == 0, err[-3000:]
+    assert not re.search(r"Traceback", err), err[-3000:]
+    assert os.path.isfile(net / "router.json5")

@@ -1,0 +1,86 @@
+"""`afm secure init`: the files, their modes, the certificate chain, the access rules."""
+
+from __future__ import annotations
+
+import json
+import stat
+
+import pytest
+
+from afm_core import keys
+from afm_core.security import ROLES, SecureDir, access_rules, init_secure_dir
+
+
+def test_init_writes_every_file_with_secrets_private(tmp_path) -> None:
+    sd = init_secure_dir(tmp_path / "net", hosts=("localhost", "10.0.0.7", "zenohd"))
+    assert sd.exists()
+    secret = ["ca-key.pem", "router-key.pem", "users.txt", "router.json5"]
+    secret += [f"{r}.json5" for r in ROLES]
+    for name in secret:
+        assert stat.S_IMODE((sd.path / name).stat().st_mode) == 0o600, name
+    assert stat.S_IMODE(sd.path.stat().st_mode) == 0o700
+    users = dict(line.split(":", 1) for line in (sd.path / "users.txt").read_text().split())
+    assert set(users) == set(ROLES)
+    for role in ROLES:  # each client file carries its own user and that user's password
+        auth = json.loads(sd.client_config(role).read_text())["transport"]["auth"]["usrpwd"]
+        assert auth == {"user": role, "password": users[role]}
+    assert users["instrument"] != users["controller"] and len(users["controller"]) >= 32
+
+
+def test_router_certificate_is_signed_by_the_ca_for_the_given_hosts(tmp_path) -> None:
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    sd = init_secure_dir(tmp_path / "net", hosts=("localhost", "10.0.0.7", "zenohd"))
+    ca = x509.load_pem_x509_certificate(sd.ca.read_bytes())
+    cert = x509.load_pem_x509_certificate((sd.path / "router.pem").read_bytes())
+    ca.public_key().verify(
+        cert.signature, cert.tbs_certificate_bytes, ec.ECDSA(cert.signature_hash_algorithm)
+    )
+    assert cert.issuer == ca.subject
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert set(san.get_values_for_type(x509.DNSName)) == {"localhost", "zenohd"}
+    assert san.get_values_for_type(x509.IPAddress) == [ipaddress.ip_address("10.0.0.7")]
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+
+
+def test_init_refuses_to_overwrite_unless_forced(tmp_path) -> None:
+    sd = init_secure_dir(tmp_path / "net")
+    before = (sd.path / "users.txt").read_text()
+    with pytest.raises(FileExistsError):
+        init_secure_dir(sd.path)
+    assert (sd.path / "users.txt").read_text() == before
+    init_secure_dir(sd.path, force=True)
+    assert (sd.path / "users.txt").read_text() != before
+    with pytest.raises(ValueError, match="host"):
+        init_secure_dir(tmp_path / "other", hosts=())
+
+
+def test_controller_rules_read_only_alerts_and_status() -> None:
+    acl = access_rules()
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    rules = {r["id"]: r for r in acl["rules"]}
+    policy = {p["id"]: p for p in acl["policies"]}["controller"]
+    granted = [rules[r] for r in policy["rules"]]
+    reads = {f"{keys.PREFIX}/*/{keys.ALERTS}", f"{keys.PREFIX}/*/{keys.STATUS}/**"}
+    for r in granted:
+        assert r["permission"] == "allow" and set(r["key_exprs"]) == reads
+    # what it may send in: subscriptions only; what it may get out: samples only
+    ingress = {msg for r in granted if "ingress" in r["flows"] for msg in r["messages"]}
+    egress = {msg for r in granted if "egress" in r["flows"] for msg in r["messages"]}
+    assert ingress == {"declare_subscriber"}
+    assert egress == {"put", "delete"}
+
+
+def test_router_config_is_one_zenoh_accepts(tmp_path) -> None:
+    from afm_core.transport import TransportConfig, zenoh_config
+
+    sd = init_secure_dir(tmp_path / "net")
+    for path in (sd.router_config, *map(sd.client_config, ROLES)):
+        zenoh_config(
+            TransportConfig(mode="client", connect=["tls/localhost:7447"], config_file=str(path))
+        )
+    with pytest.raises(ValueError):
+        SecureDir(sd.path).client_config("admin")
