@@ -20,6 +20,7 @@ Bad input raises :class:`MessageError` with a short ``reason`` that services cou
 from __future__ import annotations
 
 import json
+import math
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -462,17 +463,20 @@ def encode(msg: Message, arrays: dict[str, np.ndarray] | None = None) -> bytes |
 
 def _parse(cls: type[Message], raw: bytes | str) -> Message:
     try:
-        return cls.model_validate_json(raw)
+        msg = cls.model_validate_json(raw)
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
         raise MessageError("bad_header", f"{where}: {first['msg']}") from None
+    if max(msg.seq, msg.t_ns) >= 1 << 63:  # beyond int64: no int64 array, clock or MCAP time
+        raise MessageError("bad_header", f"seq {msg.seq} or t_ns {msg.t_ns} is beyond int64")
+    return msg
 
 
 def _schema_of(raw: bytes) -> tuple[type[Message], dict]:
     try:
         obj = json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (ValueError, RecursionError) as exc:  # also: >4300-digit ints, deep nesting
         raise MessageError("bad_json", str(exc)) from None
     if not isinstance(obj, dict):
         raise MessageError("bad_json", "not a JSON object")
@@ -510,7 +514,7 @@ def decode(payload: bytes | bytearray, expect: type[Message] | None = None) -> D
     data_start = -(-(_HEAD.size + hlen) // 8) * 8
     want = msg.shapes()
     specs = {s.name: s for s in msg.arrays}
-    if set(specs) != set(msg.ARRAYS):
+    if len(specs) != len(msg.arrays) or set(specs) != set(msg.ARRAYS):
         raise MessageError("bad_arrays", f"arrays {sorted(specs)}, expected {sorted(msg.ARRAYS)}")
     arrays: dict[str, np.ndarray] = {}
     for name, dtype in msg.ARRAYS.items():
@@ -522,14 +526,17 @@ def decode(payload: bytes | bytearray, expect: type[Message] | None = None) -> D
                 "wrong_length", f"{name} has shape {s.shape}, header says {want[name]}"
             )
         itemsize = np.dtype(dtype).itemsize
-        if s.nbytes != int(np.prod(s.shape, dtype=np.int64)) * itemsize:
+        if s.nbytes != math.prod(s.shape) * itemsize:  # Python ints: no int64 overflow
             raise MessageError("bad_arrays", f"{name}: {s.nbytes} bytes for shape {s.shape}")
         start = data_start + s.offset
         if start + s.nbytes > len(payload):
             raise MessageError("truncated", f"{name} runs past the end of the frame")
-        arrays[name] = np.frombuffer(
-            payload, dtype=dtype, count=s.nbytes // itemsize, offset=start
-        ).reshape(s.shape)
+        try:
+            arrays[name] = np.frombuffer(
+                payload, dtype=dtype, count=s.nbytes // itemsize, offset=start
+            ).reshape(s.shape)
+        except (ValueError, OverflowError) as exc:  # a shape numpy cannot hold, e.g. (0, 2, 2**62)
+            raise MessageError("bad_arrays", f"{name} of shape {s.shape}: {exc}") from None
     return _checked(Decoded(msg, arrays), expect)
 
 

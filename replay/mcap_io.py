@@ -133,8 +133,11 @@ def peek(payload: bytes | bytearray | memoryview) -> Peek | None:
         name = obj["schema_name"]
         if name not in m.BY_SCHEMA:
             return None
-        return Peek(name, int(obj["seq"]), int(obj["t_ns"]), str(obj.get("run_id", "")))
-    except (ValueError, KeyError, TypeError, struct.error):
+        t_ns = int(obj["t_ns"])
+        if not 0 <= t_ns < 1 << 63:  # what decode accepts (and fits MCAP's uint64)
+            return None
+        return Peek(name, int(obj["seq"]), t_ns, str(obj.get("run_id", "")))
+    except (ValueError, KeyError, TypeError, OverflowError, RecursionError, struct.error):
         return None
 
 
@@ -503,6 +506,10 @@ class Recording:
     def _open(self) -> McapFile:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         path = self.directory / f"{self.prefix}-{stamp}-{len(self.paths):03d}.mcap"
+        n = 1
+        while path.exists():  # a recorder restarted within the second: never overwrite
+            path = path.with_name(f"{self.prefix}-{stamp}-{len(self.paths):03d}.{n}.mcap")
+            n += 1
         self.file = McapFile(path, self.policies, self.library)
         self.file.add_metadata("modewatch", {**self.metadata, "file_index": str(len(self.paths))})
         for name, data in self._extra_metadata:
@@ -603,8 +610,7 @@ def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator
     """Every message of a finished file in log-time order (``topics``: fnmatch patterns
     on the topic). A file without a footer raises McapError: ``recover`` it first."""
     with open(path, "rb") as f:
-        reader = make_reader(f)
-        summary = _summary(reader, path)
+        reader, summary = _summary(f, path)
         wanted = None
         if topics:
             wanted = [
@@ -612,21 +618,26 @@ def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator
                 for c in summary.channels.values()
                 if any(fnmatch.fnmatchcase(c.topic, p) for p in topics)
             ]
-        for schema, channel, msg in reader.iter_messages(topics=wanted, log_time_order=True):
-            yield Record(
-                channel.topic,
-                schema.name if schema else "",
-                msg.log_time,
-                msg.publish_time,
-                msg.sequence,
-                msg.data,
-            )
+        try:
+            for schema, channel, msg in reader.iter_messages(topics=wanted, log_time_order=True):
+                yield Record(
+                    channel.topic,
+                    schema.name if schema else "",
+                    msg.log_time,
+                    msg.publish_time,
+                    msg.sequence,
+                    msg.data,
+                )
+        except McapError:
+            raise
+        except Exception as exc:  # a corrupt chunk: struct, zstd, lz4, KeyError, ...
+            raise McapError(f"{path}: corrupt ({type(exc).__name__}: {exc})") from exc
 
 
 def topics_of(path: str | Path, patterns: list[str] | None = None) -> list[str]:
     """The topics of a finished file's channels (``patterns``: fnmatch), sorted."""
     with open(path, "rb") as f:
-        summary = _summary(make_reader(f), path)
+        _, summary = _summary(f, path)
     return sorted(
         {
             c.topic
@@ -636,14 +647,15 @@ def topics_of(path: str | Path, patterns: list[str] | None = None) -> list[str]:
     )
 
 
-def _summary(reader, path):
+def _summary(f, path):
     try:
+        reader = make_reader(f)  # a file under 8 bytes: struct.error
         summary = reader.get_summary()
-    except McapError as exc:
+    except Exception as exc:  # McapError, or what a corrupt summary raises: struct, UTF-8, ...
         raise McapError(f"{path}: no summary ({exc}); run 'afm mcap recover' on it") from None
     if summary is None:
         raise McapError(f"{path}: no summary; run 'afm mcap recover' on it")
-    return summary
+    return reader, summary
 
 
 @dataclass
@@ -689,12 +701,16 @@ def scan(path: str | Path, scan_out: Scan) -> Iterator[Message]:
                 s.chunk_compression[r.compression or "none"] += 1
                 for rec in body:
                     if isinstance(rec, Message):
+                        if not _known(s, rec):
+                            return
                         yield rec
                     elif isinstance(rec, Schema):
                         s.schemas[rec.id] = rec
                     elif isinstance(rec, Channel):
                         s.channels[rec.id] = rec
             elif isinstance(r, Message):
+                if not _known(s, r):
+                    return
                 yield r
             elif isinstance(r, Schema):
                 s.schemas[r.id] = r
@@ -707,6 +723,16 @@ def scan(path: str | Path, scan_out: Scan) -> Iterator[Message]:
             elif isinstance(r, DataEnd):
                 s.complete = True  # the summary that follows repeats what we have
                 return
+
+
+def _known(s: Scan, msg: Message) -> bool:
+    """Whether a message's channel (and its schema) came before it, as MCAP requires; if
+    not, the file is corrupt from there on and the scan stops (``stopped`` says why)."""
+    ch = s.channels.get(msg.channel_id)
+    if ch is not None and (ch.schema_id == 0 or ch.schema_id in s.schemas):
+        return True
+    s.stopped = f"a message on channel {msg.channel_id}, which has no channel or schema record"
+    return False
 
 
 @dataclass(frozen=True)
@@ -836,3 +862,14 @@ def summarize(path: str | Path) -> dict:
         "topics": topics,
         "metadata": {md.name: md.metadata for md in s.metadata},
     }
+
+
+def is_finished(path: str | Path) -> bool:
+    """Whether a file ends as a finished MCAP file does (its closing magic): a recording
+    whose writer was killed does not. Reads 8 bytes, not the file."""
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell() < 2 * len(MAGIC):
+            return False
+        f.seek(-len(MAGIC), os.SEEK_END)
+        return f.read(len(MAGIC)) == MAGIC

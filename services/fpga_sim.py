@@ -17,6 +17,7 @@ from collections import Counter
 from collections.abc import Callable
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from afm_core import keys
@@ -157,8 +158,13 @@ class FpgaSim:
         settings = self.settings.model_copy(update={"sweep": req.sweep})
         try:
             table = compute_table(settings, quiet=True)
-        except ValueError as exc:
+            # what start builds: a dwell of 1e300 s overflows here rather than at start
+            FpgaEmulator(table, settings.adc, settings.sweep, settings.instrument, "")
+        except (ValueError, OverflowError, MemoryError) as exc:  # steps: inf, or 1e12
             return self._reply(False, f"sweep refused: {exc}")
+        if not (np.isfinite(table.table_nm).all() and np.isfinite(table.result.rms_q).all()):
+            # e.g. 1 kHz: NaN orbits, whose Truth would end the service at its first tick
+            return self._reply(False, "sweep refused: no steady orbit at some of its frequencies")
         self.settings, self.table = settings, table
         return self._reply(True)
 

@@ -134,6 +134,11 @@ class FeaturizerNode:
             return self._reject("calibration_change", f"{calib} after {self._calib}")
         if chunk.n_samples > c.capacity - 4 * self._margin - 4096:
             return self._reject("too_large", f"{chunk.n_samples} samples, capacity {c.capacity}")
+        length = chunk.sample_rate_hz / chunk.drive_frequency_hz  # samples a period
+        if chunk.drive_phase_rad is not None and not 2 <= length < math.inf:
+            return self._reject(
+                "bad_frequency", f"{chunk.drive_frequency_hz} Hz: {length} samples a period"
+            )
         if self._last_seq is not None and chunk.seq <= self._last_seq:
             return self._reject("out_of_order", f"seq {chunk.seq} after {self._last_seq}")
         if self._expect_sample is not None and chunk.first_sample < self._expect_sample:
