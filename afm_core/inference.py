@@ -25,7 +25,9 @@ resets the debouncers (a mode that was active is cleared, cause ``run_change`` o
 ``max_gap_periods`` between analysed windows (0.3 s by default: the queue dropped far
 more than its own length), or samples
 missing between two windows (the featurizer restarted after lost raw chunks: the start
-samples no longer match the period count at the drive frequency).
+samples no longer match the period count at the drive frequency). A windows message
+of seq 0 within a run is a restarted featurizer: counted (``upstream_restarts``, with
+the outage in raw samples), then the same reset as a gap.
 """
 
 from __future__ import annotations
@@ -347,12 +349,15 @@ class InferenceNode:
         out: list[Output] = []
         if msg.run_id != self._run:
             out += self._run_change(msg.run_id, now_ns)
+        restarted = msg.seq == 0 and self._last_msg_seq is not None
+        if restarted:  # the featurizer restarted within the run: seq and periods from 0
+            self._upstream_restart(float(a["start_sample"][0]))
         last = self._last_in
         if np.any(np.diff(index) <= 0) or (last is not None and index[0] <= last.period_index):
             return self._reject(
                 "out_of_order", f"periods {index.tolist()} after {last and last.period_index}"
             )
-        gap = self._last_msg_seq is not None and msg.seq != self._last_msg_seq + 1
+        gap = not restarted and self._last_msg_seq not in (None, msg.seq - 1)
         if gap:
             self.counters["gaps_seq"] += 1
         self._last_msg_seq = msg.seq
@@ -369,7 +374,7 @@ class InferenceNode:
                 msg.source_seq,
                 now_ns,
             )
-            if (gap and i == 0) or self._samples_missing(self._last_in, win):
+            if (i == 0 and (gap or restarted)) or self._samples_missing(self._last_in, win):
                 win.reset = "gap"
             self._last_in = win
             self._push(win)
@@ -401,6 +406,18 @@ class InferenceNode:
             if dropped.reset and not q:
                 win.reset = win.reset or dropped.reset
         q.append(win)
+
+    def _upstream_restart(self, start_sample: float) -> None:
+        """A windows message of seq 0 within a run: the featurizer restarted (its periods
+        count from 0 again). Counted, with the raw samples between the last window before
+        and the first after (``upstream_outage_samples``: none of them analysed); the
+        next window resets the debouncers as a gap."""
+        self.counters["upstream_restarts"] += 1
+        if self._last_in is not None:
+            outage = max(0.0, start_sample - self._last_in.start_sample)
+            self.counters["upstream_outage_samples"] += int(outage)
+        self._last_in = None
+        self._last_forecast = None  # of a period numbered by the featurizer that died
 
     def _run_change(self, run_id: str, now_ns: int) -> list[Output]:
         """A new run: clear what the old one left active; windows of the old run still
@@ -556,7 +573,7 @@ class InferenceNode:
         if self._last_forecast is None:
             return None, None
         of, u_hat = self._last_forecast
-        u = w.x[0]
+        u = w.x[0].astype(np.float64)  # float32 squares of finite windows overflow to inf
         ptp = float(np.ptp(u))
         if ptp <= 0:
             return None, w.period_index - of

@@ -306,6 +306,33 @@ def test_hysteresis_defaults_come_from_the_probes(node_of) -> None:
         node_of(debounce=DebounceConfig(threshold_on=0.3, threshold_off=0.6))
 
 
+def test_a_featurizer_restart_within_a_run_is_a_counted_gap_not_out_of_order(node_of) -> None:
+    """Its windows restart at seq 0 and period 0 (the run goes on): none is rejected, the
+    restart and its outage are counted, an active mode clears with cause gap."""
+    node = node_of(batch=1, source_mode2="harmonic", debounce=DebounceConfig(windows=3))
+    alerts = []
+
+    def feed(seq, period, start):
+        out = node.process_payload(windows_payload(seq, [period], a6=0.5, start_sample=[start]), 0)
+        alerts.extend(msg for name, msg, _ in out if name == keys.ALERTS)
+
+    per = FS / F_HZ
+    for i in range(6):
+        feed(i, 1000 + 10 * i, (1000 + 10 * i) * per)
+    assert [a.transition for a in alerts if a.mode == 2] == ["onset"]
+    last_start = 1050 * per
+    outage = 3 * FS  # three seconds of raw nobody featurized
+    for i in range(4):  # the new featurizer counts from 0
+        feed(i, 10 * i, last_start + outage + 10 * i * per)
+    assert node.counters.get("out_of_order", 0) == 0 and node.counters["rejected"] == 0
+    assert node.counters["upstream_restarts"] == 1
+    assert node.counters["upstream_outage_samples"] == int(outage)
+    assert node.counters.get("gaps_seq", 0) == 0
+    assert node.counters["windows_in"] == 10
+    transitions = [(a.transition, a.cause) for a in alerts if a.mode == 2]
+    assert transitions == [("onset", "debounced"), ("clear", "gap"), ("onset", "debounced")]
+
+
 def test_alerts_from_windows_reset_by_a_gap_and_a_new_run(node_of) -> None:
     node = node_of(batch=1, source_mode2="harmonic", debounce=DebounceConfig(windows=3))
     alerts = []
