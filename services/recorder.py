@@ -11,7 +11,9 @@ status beat carries every count, and at any moment
     received = written + pending + dropped_buffer_full + dropped_write_error + raw_skipped
 
 (written: in a closed chunk in a file; pending: in the buffer or an open chunk).
-SIGINT/SIGTERM: stop listening, write what is buffered, finish the file, exit 0.
+SIGINT/SIGTERM: stop listening, write what is buffered, finish the file, exit 0. One
+recorder a directory (``.recorder.lock``); a recorder started on a directory first
+finishes the files a killed one left there (``finish_torn``), so every file is valid.
 """
 
 from __future__ import annotations
@@ -230,10 +232,74 @@ class Recorder:
             self._write_failed(exc, 0)
 
 
+LOCK_NAME = ".recorder.lock"
+
+
+class DirectoryInUseError(RuntimeError):
+    """Another live recorder writes this directory."""
+
+
+def claim_directory(out: Path) -> int:
+    """Hold ``out/.recorder.lock`` for the rest of this process (the kernel lets go when it
+    dies, SIGKILL included): one recorder a directory, and a torn file in a directory
+    nobody holds is a dead recorder's. Returns the lock's descriptor."""
+    import fcntl
+
+    out.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        msg = f"another recorder is writing {out} ({LOCK_NAME} is held)"
+        raise DirectoryInUseError(msg) from None
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())
+    return fd
+
+
+def finish_torn(out: Path, counters: Counter[str]) -> list[Path]:
+    """Finish every file a killed recorder left in ``out`` (no footer, a torn last chunk):
+    each is rewritten in place with every complete record it holds (``mcap_io.recover``,
+    then an atomic rename). What the torn tail held is lost; it is counted here
+    (``bytes_torn``) and shows as a sequence gap in ``afm inspect``. Call it only while
+    holding the directory (``claim_directory``)."""
+    done = []
+    for path in sorted(out.glob("*.mcap")):
+        if mcap_io.is_finished(path):
+            continue
+        tmp = path.with_name(path.name + ".recovering")
+        try:
+            report = mcap_io.recover(path, tmp)
+            os.replace(tmp, path)
+        except (OSError, mcap_io.McapError) as exc:
+            counters["files_unrecoverable"] += 1
+            log.error("cannot finish %s, left as it is: %s", path, exc)
+            tmp.unlink(missing_ok=True)
+            continue
+        counters["files_recovered"] += 1
+        counters["messages_recovered"] += report.messages
+        counters["bytes_torn"] += report.source_bytes - report.salvaged_bytes
+        log.warning(
+            "finished %s, left unfinished by a recorder that died: %d messages kept, "
+            "%d torn bytes lost",
+            path.name,
+            report.messages,
+            report.source_bytes - report.salvaged_bytes,
+        )
+        done.append(path)
+    return done
+
+
 def main(settings: RecorderSettings, instrument: str, transport: TransportConfig) -> int:
     from afm_core.cli import software_version
 
     stopper = Stopper()
+    try:
+        lock = claim_directory(Path(settings.out))
+    except DirectoryInUseError as exc:
+        print(f"recorder: error: {exc}", file=sys.stderr)
+        return 2
     metadata = {
         "software_version": software_version(),
         "instrument": instrument,
@@ -242,7 +308,7 @@ def main(settings: RecorderSettings, instrument: str, transport: TransportConfig
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     rec = Recorder(settings, instrument, metadata)
-    Path(settings.out).mkdir(parents=True, exist_ok=True)
+    finish_torn(Path(settings.out), rec.counters)
     with Session(transport) as session:
         beat = StatusBeat(session, instrument, SERVICE, rec.counts, lambda: rec.state).start()
         for name in settings.names:
@@ -257,6 +323,7 @@ def main(settings: RecorderSettings, instrument: str, transport: TransportConfig
     cpu = os.times()
     done = {**counts, "cpu_s": round(cpu.user + cpu.system, 3)}
     print(json.dumps({**done, "paths": [str(p) for p in rec.recording.paths]}), flush=True)
+    os.close(lock)
     return 0
 
 

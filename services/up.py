@@ -223,6 +223,7 @@ def main(args: argparse.Namespace) -> int:
     kids = children(args)
     if args.record:  # first to start, last to stop: it records the others' whole lives
         rec = [sys.executable, "-m", "services.recorder", *joins(args), "--out", args.record]
+        rec += ["--raw", args.record_raw]
         common = ["-i", args.instrument, "--log-level", args.log_level]
         kids.insert(0, Child("recorder", [*rec, *common]))
     if args.secure:  # the router before everything: the others are its clients
@@ -287,6 +288,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--y", type=float, help="drive amplitude (default: the preset's)")
     p.add_argument("--pace", choices=["realtime", "max"], default="realtime")
     p.add_argument("--record", metavar="DIR", help="also record every key to MCAP files in DIR")
+    p.add_argument(
+        "--record-raw",
+        default="all",
+        metavar="all|off|every:N",
+        help="which raw chunks --record keeps (default: %(default)s; 250 MS/s of raw is "
+        "500 MB/s of disk)",
+    )
     p.add_argument(
         "--duration",
         type=float,

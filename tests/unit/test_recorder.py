@@ -76,3 +76,39 @@ def test_a_write_error_loses_only_what_was_not_on_disk_and_says_so(tmp_path, mon
     first, second = rec.recording.paths
     fixed = io.recover(first, tmp_path / "fixed.mcap")
     assert fixed.messages + io.summarize(second)["messages"] == c["written"]
+
+
+def test_one_recorder_a_directory_and_a_dead_ones_torn_file_is_finished(tmp_path) -> None:
+    """The lock refuses a second recorder; finish_torn rewrites a file with no footer in
+    place, keeping every complete record, and leaves finished files alone."""
+    import os
+    from collections import Counter
+
+    from services.recorder import DirectoryInUseError, claim_directory, finish_torn
+
+    fd = claim_directory(tmp_path)
+    with pytest.raises(DirectoryInUseError):
+        claim_directory(tmp_path)
+    os.close(fd)  # what the kernel does when a recorder dies
+    os.close(claim_directory(tmp_path))
+
+    settings = RecorderSettings(out=str(tmp_path), chunk_mb=0.01)
+    rec = Recorder(settings, "sim0", {"software_version": "1"})
+    for i in range(40):
+        rec.intake.put(RAW, raw_payload(i))
+    rec.drain_and_close()
+    (done,) = rec.recording.paths
+    torn = tmp_path / "sim0-torn-000.mcap"
+    data = done.read_bytes()
+    torn.write_bytes(data[: len(data) * 2 // 3])  # killed mid-file: no footer, a cut chunk
+    assert io.is_finished(done) and not io.is_finished(torn)
+    before = done.stat().st_mtime_ns
+
+    counters: Counter[str] = Counter()
+    assert finish_torn(tmp_path, counters) == [torn]
+    s = io.summarize(torn)
+    assert s["complete"] and 0 < s["messages"] < 40
+    assert counters["files_recovered"] == 1 and counters["messages_recovered"] == s["messages"]
+    assert counters["bytes_torn"] > 0
+    assert done.stat().st_mtime_ns == before  # a finished file is not touched
+    assert finish_torn(tmp_path, Counter()) == []  # and a finished torn file is finished

@@ -1,0 +1,160 @@
+"""Faults under `afm up`: kill -9 each service in turn during one recorded run.
+
+Each comes back by itself; its loss is counted where it shows (the featurizer's outage
+at inference, in raw samples; the recorder's finished torn file; `afm up`'s restart
+count); the recording stays valid; modes and alerts resume.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+
+import pytest
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.transport import Session, TransportConfig, free_endpoint
+
+INSTRUMENT = "sim0"
+
+
+class Watch:
+    """The latest Status of each service, how often each restarted (its uptime went
+    back), and when windows, modes and alerts last arrived."""
+
+    def __init__(self, port: int) -> None:
+        self.session = Session(
+            TransportConfig(connect=[f"tcp/127.0.0.1:{port}"], listen=["tcp/127.0.0.1:0"])
+        )
+        self.lock = threading.RLock()  # predicates given to until() read through counter()
+        self.status: dict[str, m.Status] = {}
+        self.restarts: Counter[str] = Counter()
+        self.count: Counter[str] = Counter()
+        self.alerts: list[float] = []
+        for name in ("status/*", keys.WINDOWS, keys.MODES, keys.ALERTS):
+            self.session.subscribe(keys.key(INSTRUMENT, name), self._on)
+
+    def _on(self, key: str, payload: bytes) -> None:
+        name = keys.name_of(key)[1]
+        with self.lock:
+            self.count[name] += 1
+            if name == keys.ALERTS:
+                self.alerts.append(time.monotonic())
+            if not name.startswith("status/"):
+                return
+            st = m.decode(payload, expect=m.Status).msg
+            old = self.status.get(st.service)
+            if old is not None and st.uptime_s < old.uptime_s:
+                self.restarts[st.service] += 1
+            self.status[st.service] = st
+
+    def until(self, predicate, timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                if predicate(self):
+                    return
+            time.sleep(0.1)
+        with self.lock:
+            seen = {s: (st.uptime_s, st.counters) for s, st in self.status.items()}
+        raise AssertionError(f"{what}: not within {timeout} s; seen {seen}, {self.count}")
+
+    def counter(self, service: str, name: str) -> int:
+        with self.lock:
+            st = self.status.get(service)
+            return st.counters.get(name, 0) if st else 0
+
+
+def pid_of(service: str, port: int) -> int:
+    out = subprocess.run(
+        ["pgrep", "-f", f"services\\.{service} .*tcp/127\\.0\\.0\\.1:{port}"],
+        capture_output=True,
+        text=True,
+    ).stdout.split()
+    assert len(out) == 1, (service, out)
+    return int(out[0])
+
+
+@pytest.mark.slow
+def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
+    from replay import mcap_io
+
+    port = int(free_endpoint().rsplit(":", 1)[1])
+    rec = tmp_path / "rec"
+    out, err = open(tmp_path / "up.out", "w+"), open(tmp_path / "up.err", "w+")  # noqa: SIM115
+    argv = ["up", "--port", str(port), "--record", str(rec), "--record-raw", "every:100"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "afm_core.cli", *argv, "--log-level", "INFO"],
+        stdout=out,
+        stderr=err,
+    )
+    services = ("recorder", "fpga_sim", "featurizer", "inference")
+    watch = None
+    try:
+        watch = Watch(port)
+        watch.until(lambda w: set(services) <= set(w.status), 180, "every service up")
+        watch.until(lambda w: w.count[keys.MODES] > 0, 120, "modes flowing")
+
+        for name in ("inference", "fpga_sim", "featurizer", "recorder"):
+            watch.until(lambda w, n=name: w.status[n].uptime_s > 3, 60, f"{name} settled")
+            before = dict(watch.count)
+            os.kill(pid_of(name, port), signal.SIGKILL)
+            watch.until(lambda w, n=name: w.restarts[n] == 1, 120, f"{name} back")
+            # what flows downstream of it resumes
+            flow = keys.WINDOWS if name in ("fpga_sim", "featurizer") else keys.MODES
+            watch.until(lambda w, f=flow, b=before: w.count[f] > b.get(f, 0) + 20, 120, flow)
+            if name == "inference":
+                restarted_at = time.monotonic()
+                watch.until(lambda w: w.count[keys.MODES] > 0, 60, "modes after restart")
+            if name == "featurizer":  # the raw it missed: an outage counted at inference
+                watch.until(
+                    lambda w: (
+                        w.counter("inference", "upstream_restarts") == 1
+                        and w.counter("inference", "upstream_outage_samples") > 0
+                    ),
+                    60,
+                    "the featurizer's outage counted at inference",
+                )
+                assert watch.counter("inference", "out_of_order") == 0
+            if name == "recorder":  # the new one finished the file the killed one tore
+                watch.until(
+                    lambda w: w.counter("recorder", "files_recovered") == 1,
+                    60,
+                    "the torn file finished",
+                )
+        watch.until(
+            lambda w: any(t > restarted_at for t in w.alerts),
+            180,
+            "an alert after inference came back",
+        )
+        assert dict(watch.restarts) == dict.fromkeys(services, 1)
+    finally:
+        if watch:
+            watch.session.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=90)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    out.seek(0), err.seek(0)
+    lines, log = out.read().strip().splitlines(), err.read()
+    assert proc.returncode == 0, log[-4000:]
+    status_lines = [line for line in lines if "| restarts " in line]  # not the recorder's
+    assert status_lines and "restarts 4" in status_lines[-1], lines[-3:]
+    assert log.count("restarting in") == 4, log[-4000:]
+    assert "Traceback" not in log, log[-4000:]
+    # every file of the recording is valid, the torn one included
+    files = sorted(rec.glob("*.mcap"))
+    assert len(files) >= 2, files
+    summaries = [mcap_io.summarize(f) for f in files]
+    assert all(s["complete"] for s in summaries), [(s["file"], s["stopped"]) for s in summaries]
+    recovered = [s for s in summaries if s["library"].startswith("modewatch-recover")]
+    assert len(recovered) == 1 and recovered[0]["messages"] > 0
