@@ -521,6 +521,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="a name or address the router is reached by, repeatable; clients verify it "
         "(default: localhost and 127.0.0.1)",
     )
+    si.add_argument(
+        "--seen-at",
+        metavar="PATH",
+        help="the folder as the config files' readers see it, e.g. /secure where "
+        "docker/compose.secure.yaml mounts it (default: DIR, absolute)",
+    )
     si.add_argument("--force", action="store_true", help="remake an existing one (new passwords)")
     si.set_defaults(func=_cmd_secure_init)
     return parser
@@ -530,7 +536,8 @@ def _cmd_secure_init(args) -> int:
     from afm_core.security import DEFAULT_HOSTS, init_secure_dir
 
     try:
-        sd = init_secure_dir(args.dir, tuple(args.host or DEFAULT_HOSTS), force=args.force)
+        hosts = tuple(args.host or DEFAULT_HOSTS)
+        sd = init_secure_dir(args.dir, hosts, force=args.force, seen_at=args.seen_at)
     except FileExistsError as exc:
         print(f"afm secure init: error: {exc}", file=sys.stderr)
         return 1

@@ -222,11 +222,16 @@ def _certificates(d: Path, hosts: tuple[str, ...]) -> None:
 
 
 def init_secure_dir(
-    path: str | Path, hosts: tuple[str, ...] = DEFAULT_HOSTS, force: bool = False
+    path: str | Path,
+    hosts: tuple[str, ...] = DEFAULT_HOSTS,
+    force: bool = False,
+    seen_at: str | None = None,
 ) -> SecureDir:
     """Make a secured network's CA, router certificate (valid for ``hosts``), passwords
     and config files in ``path``. Refuses (FileExistsError) to overwrite one that exists
-    unless ``force``: new passwords would lock out every machine configured with the old."""
+    unless ``force``: new passwords would lock out every machine configured with the old.
+    ``seen_at``: the folder as the config files' readers will see it (a container's
+    mount point, e.g. /secure); default: ``path`` itself, absolute."""
     sd = SecureDir(Path(path))
     if sd.exists() and not force:
         raise FileExistsError(f"{sd.path} already holds a secured network (force to remake it)")
@@ -235,21 +240,22 @@ def init_secure_dir(
     sd.path.mkdir(parents=True, exist_ok=True)
     os.chmod(sd.path, 0o700)
     d = sd.path.resolve()
+    seen = Path(seen_at) if seen_at else d
     _certificates(d, tuple(hosts))
     passwords = {role: secrets.token_urlsafe(24) for role in ROLES}
     _write(d / "users.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()), secret=True)
-    tls = {"root_ca_certificate": str(d / "ca.pem")}
+    tls = {"root_ca_certificate": str(seen / "ca.pem")}
     router = {
         "mode": "router",
         "transport": {
             "link": {
                 "tls": {
                     **tls,
-                    "listen_certificate": str(d / "router.pem"),
-                    "listen_private_key": str(d / "router-key.pem"),
+                    "listen_certificate": str(seen / "router.pem"),
+                    "listen_private_key": str(seen / "router-key.pem"),
                 }
             },
-            "auth": {"usrpwd": {"dictionary_file": str(d / "users.txt")}},
+            "auth": {"usrpwd": {"dictionary_file": str(seen / "users.txt")}},
         },
         "access_control": access_rules(),
     }

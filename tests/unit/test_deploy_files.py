@@ -89,3 +89,59 @@ def test_session_watch_counts_arrivals_and_departures() -> None:
 def test_router_refuses_a_bad_instrument(capsys) -> None:
     assert router.cli(["-i", "no/slash"]) == 2
     assert "router: error" in capsys.readouterr().err
+
+
+SECURE = ROOT / "docker" / "compose.secure.yaml"
+
+
+def test_secure_override_puts_every_service_on_tls_with_only_its_own_files(tmp_path) -> None:
+    """docker/compose.secure.yaml: zenohd on TLS with the router config; each service a TLS
+    client as the instrument user, mounting the CA and its own file and no key, and every
+    path a config file names is one the override mounts."""
+    import json
+
+    from afm_core.security import init_secure_dir
+
+    yaml = pytest.importorskip("yaml", reason="pyyaml (the dev extra) is not installed")
+    over = yaml.safe_load(SECURE.read_text())["services"]
+    assert set(over) == APP_SERVICES | {"zenohd"}
+    z = over["zenohd"]
+    assert _flag(z["command"], "-l", "--listen") == "tls/[::]:7447"
+    assert _flag(z["command"], "-c", "--config") == "/secure/router.json5"
+    sd = init_secure_dir(tmp_path / "secure", hosts=("zenohd",), seen_at="/secure")
+
+    def mounted(service: dict) -> dict[str, str]:  # container path -> host file name
+        out = {}
+        for v in service["volumes"]:
+            host, inside, *_ = v.split(":")
+            if host.startswith("./secure/"):
+                out[inside] = host.removeprefix("./secure/")
+        return out
+
+    router_files = mounted(z)
+    assert router_files["/secure/router.json5"] == "router.json5"
+    tls = json.loads(sd.router_config.read_text())["transport"]
+    named = [*tls["link"]["tls"].values(), tls["auth"]["usrpwd"]["dictionary_file"]]
+    assert set(named) <= set(router_files), named
+    inst = json.loads(sd.client_config("instrument").read_text())["transport"]["link"]["tls"]
+    for name in APP_SERVICES:
+        cmd = over[name]["command"]
+        assert _flag(cmd, "-m", "--mode") == "client", name
+        assert _flag(cmd, "-e", "--connect") == "tls/zenohd:7447", name
+        assert _flag(cmd, "-c", "--config") == "/secure/instrument.json5", name
+        files = mounted(over[name])
+        assert set(files.values()) == {"ca.pem", "instrument.json5"}, (name, files)
+        assert inst["root_ca_certificate"] in files, name
+    for f in router_files.values():  # what the override mounts exists in a made folder
+        assert (sd.path / f).is_file(), f
+
+
+@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")
+def test_docker_compose_accepts_the_secure_override() -> None:
+    r = subprocess.run(
+        ["docker-compose", "-f", str(COMPOSE), "-f", str(SECURE), "config", "-q"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
