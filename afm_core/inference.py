@@ -349,6 +349,8 @@ class InferenceNode:
         out: list[Output] = []
         if msg.run_id != self._run:
             out += self._run_change(msg.run_id, now_ns)
+            if msg.seq > 0:  # a run under way: this node started (or restarted) mid-run
+                self.counters["messages_before_join"] += msg.seq
         restarted = msg.seq == 0 and self._last_msg_seq is not None
         if restarted:  # the featurizer restarted within the run: seq and periods from 0
             self._upstream_restart(float(a["start_sample"][0]))

@@ -150,9 +150,12 @@ class Recorder:
         self.state = "recording"
         self._lost_in_files = 0
         self._raw_topic_suffix = "/" + keys.RAW
+        self._last_seq: dict[str, tuple[str, int]] = {}  # key -> (run id, seq)
 
     def handle(self, key: str, payload: bytes, t_ns: int) -> None:
         info = mcap_io.peek(payload)
+        if info is not None:
+            self._track(key, info)
         if key.endswith(self._raw_topic_suffix) and (
             self.raw_every == 0 or (info is not None and info.seq % self.raw_every)
         ):
@@ -170,6 +173,23 @@ class Recorder:
             f = self.recording.file
             taken = f is not None and f.messages > before  # then it is among the pending
             self._write_failed(exc, 0 if taken else 1)
+
+    def _track(self, key: str, info: mcap_io.Peek) -> None:
+        """What never reached the recorder, from each key's sequence numbers:
+        ``seq_missing`` (holes within a run), ``messages_before_join`` (a key first seen
+        mid-run: the recorder started, or restarted, late), ``seq_restarts`` (its
+        publisher restarted within the run)."""
+        prev = self._last_seq.get(key)
+        self._last_seq[key] = (info.run_id, info.seq)
+        if prev is None or prev[0] != info.run_id:
+            if prev is None and info.seq > 0:
+                self.counters["messages_before_join"] += info.seq
+            return
+        step = info.seq - prev[1]
+        if step > 1:
+            self.counters["seq_missing"] += step - 1
+        elif step <= 0:
+            self.counters["seq_restarts" if info.seq == 0 else "seq_out_of_order"] += 1
 
     def _note_run(self, payload: bytes) -> None:
         """A run's start, as a metadata record too (config and software version)."""

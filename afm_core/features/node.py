@@ -125,6 +125,9 @@ class FeaturizerNode:
         c = self.config
         if chunk.run_id != self._run:
             self._new_run(chunk.run_id)
+            if chunk.seq > 0:  # a run under way: this node started (or restarted) mid-run
+                self.counters["chunks_before_join"] += chunk.seq
+                self.counters["samples_before_join"] += chunk.first_sample
         if self._rate is not None and chunk.sample_rate_hz != self._rate:
             return self._reject(
                 "sample_rate_change", f"{chunk.sample_rate_hz} Hz in a {self._rate} Hz run"
@@ -149,9 +152,13 @@ class FeaturizerNode:
         gap = self._last_seq is not None and (
             chunk.seq != self._last_seq + 1 or chunk.first_sample != self._expect_sample
         )
-        if gap:
+        if gap:  # what the missing samples held, at this chunk's drive and sample rate
+            lost = chunk.first_sample - (self._expect_sample or 0)
+            periods = round(lost * chunk.drive_frequency_hz / chunk.sample_rate_hz)
             self.counters["gaps"] += 1
-            self.counters["samples_lost"] += chunk.first_sample - (self._expect_sample or 0)
+            self.counters["samples_lost"] += lost
+            self.counters["periods_lost"] += periods
+            self.counters["windows_lost"] += periods // self.config.thin
         if gap or self._last_seq is None or cut != self._cut:
             self._restart_buffer(chunk.first_sample)
         try:

@@ -109,9 +109,13 @@ def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
             # what flows downstream of it resumes
             flow = keys.WINDOWS if name in ("fpga_sim", "featurizer") else keys.MODES
             watch.until(lambda w, f=flow, b=before: w.count[f] > b.get(f, 0) + 20, 120, flow)
-            if name == "inference":
+            if name == "inference":  # the windows it missed while down: counted
                 restarted_at = time.monotonic()
-                watch.until(lambda w: w.count[keys.MODES] > 0, 60, "modes after restart")
+                watch.until(
+                    lambda w: w.counter("inference", "messages_before_join") > 0,
+                    60,
+                    "inference's outage counted",
+                )
             if name == "featurizer":  # the raw it missed: an outage counted at inference
                 watch.until(
                     lambda w: (
@@ -122,6 +126,7 @@ def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
                     "the featurizer's outage counted at inference",
                 )
                 assert watch.counter("inference", "out_of_order") == 0
+                assert watch.counter("featurizer", "chunks_before_join") > 0
             if name == "recorder":  # the new one finished the file the killed one tore
                 watch.until(
                     lambda w: w.counter("recorder", "files_recovered") == 1,

@@ -166,6 +166,14 @@ def test_a_dropped_chunk_is_a_gap_no_period_spans(small_table) -> None:
     periods, windows = run(node, payloads[:5] + payloads[6:])
     assert node.counters["gaps"] == 1
     assert node.counters["samples_lost"] == lost.n_samples
+    expect = round(lost.n_samples * payloads[6][0].drive_frequency_hz / FS)
+    assert node.counters["periods_lost"] == expect > 0
+    assert node.counters["windows_lost"] == expect  # thin=1: a window every period
+    late = FeaturizerNode(FeaturizerConfig(thin=1))  # one started with chunk 3 of the run
+    run(late, payloads[3:6])
+    assert late.counters["chunks_before_join"] == 3
+    assert late.counters["samples_before_join"] == payloads[3][0].first_sample > 0
+    assert node.counters.get("chunks_before_join", 0) == 0
     starts = cat(periods, "start_sample")
     ends = starts + FS / cat(periods, "drive_frequency_hz")
     hole = (lost.first_sample, lost.first_sample + lost.n_samples)

@@ -331,6 +331,18 @@ def test_a_featurizer_restart_within_a_run_is_a_counted_gap_not_out_of_order(nod
     assert node.counters["windows_in"] == 10
     transitions = [(a.transition, a.cause) for a in alerts if a.mode == 2]
     assert transitions == [("onset", "debounced"), ("clear", "gap"), ("onset", "debounced")]
+    assert node.counters.get("messages_before_join", 0) == 0
+
+
+def test_a_node_started_mid_run_counts_what_it_never_saw(node_of) -> None:
+    """Its first windows message of a run has seq 7: seven it never saw (inference
+    restarted while the featurizer went on), counted; a new run from seq 0 adds nothing."""
+    node = node_of(batch=1)
+    node.process_payload(windows_payload(7, [700]), 0)
+    node.process_payload(windows_payload(8, [800]), 0)
+    node.process_payload(windows_payload(0, [0], run_id="run2"), 0)
+    assert node.counters["messages_before_join"] == 7
+    assert node.counters["windows_in"] == 3 and node.counters.get("gaps_seq", 0) == 0
 
 
 def test_alerts_from_windows_reset_by_a_gap_and_a_new_run(node_of) -> None:

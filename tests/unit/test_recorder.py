@@ -112,3 +112,19 @@ def test_one_recorder_a_directory_and_a_dead_ones_torn_file_is_finished(tmp_path
     assert counters["bytes_torn"] > 0
     assert done.stat().st_mtime_ns == before  # a finished file is not touched
     assert finish_torn(tmp_path, Counter()) == []  # and a finished torn file is finished
+
+
+def test_what_never_reached_the_recorder_is_counted_from_sequence_numbers(tmp_path) -> None:
+    """Joined mid-run at raw seq 3, a hole of 2, a publisher restarted at 0; status from 0."""
+    rec = Recorder(RecorderSettings(out=str(tmp_path)), "sim0", {"software_version": "1"})
+    for seq in (3, 4, 7, 8, 0, 1):
+        rec.handle(RAW, raw_payload(seq), 1)
+    for seq in range(3):
+        rec.handle(STATUS, status_payload(seq), 1)
+    rec.drain_and_close()
+    c = rec.counts()
+    assert c["messages_before_join"] == 3
+    assert c["seq_missing"] == 2
+    assert c["seq_restarts"] == 1
+    assert c.get("seq_out_of_order", 0) == 0
+    assert c["written"] == 9  # counted, and every message still recorded
