@@ -61,7 +61,8 @@ class TransportConfig(BaseModel):
     ] = None
     multicast_scouting: Annotated[bool, Field(description="Multicast scouting")] = False
     shm_pool_mib: Annotated[
-        int | None, Field(description="Shared-memory pool size, MiB (None: Zenoh's default)", ge=1)
+        int | None,
+        Field(description="Shared-memory pool, MiB (0: off; None: Zenoh's default)", ge=0),
     ] = 256
 
 
@@ -73,7 +74,9 @@ def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
-    if cfg.shm_pool_mib is not None:
+    if cfg.shm_pool_mib == 0:
+        conf.insert_json5("transport/shared_memory/enabled", "false")
+    elif cfg.shm_pool_mib is not None:
         conf.insert_json5("transport/shared_memory/enabled", "true")
         conf.insert_json5(
             "transport/shared_memory/transport_optimization/pool_size",

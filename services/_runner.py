@@ -83,6 +83,14 @@ def add_transport_args(p: argparse.ArgumentParser, hub: bool = False) -> None:
         help="multicast scouting on (LANs that allow it)",
     )
     g.add_argument(
+        "--shm-mib",
+        type=int,
+        default=TransportConfig().shm_pool_mib,
+        metavar="MIB",
+        help="Zenoh shared-memory pool for payloads to processes on this host, MiB; 0: "
+        "off, everything over the link (default: %(default)s)",
+    )
+    g.add_argument(
         "-i",
         "--instrument",
         default=keys.DEFAULT_INSTRUMENT,
@@ -110,6 +118,7 @@ def transport_config(args: argparse.Namespace, hub: bool = False) -> TransportCo
         listen=listen,
         config_file=args.zenoh_config,
         multicast_scouting=args.multicast,
+        shm_pool_mib=args.shm_mib,
     )
 
 

@@ -99,10 +99,11 @@ def joins(args: argparse.Namespace, hub: bool = False) -> list[str]:
     """How a child joins the network. Plain: peers on loopback, fpga_sim (``hub``)
     listening on ``--port``. ``--secure``: clients of the router over TLS, as the
     ``instrument`` user."""
+    shm = ["--shm-mib", str(args.shm_mib)]
     if args.secure:
         cfg = str(SecureDir(Path(args.secure)).client_config("instrument"))
-        return ["-m", "client", "-e", f"tls/localhost:{args.port}", "-c", cfg]
-    return ["-l" if hub else "-e", f"tcp/127.0.0.1:{args.port}"]
+        return ["-m", "client", "-e", f"tls/localhost:{args.port}", "-c", cfg, *shm]
+    return ["-l" if hub else "-e", f"tcp/127.0.0.1:{args.port}", *shm]
 
 
 def own_transport(args: argparse.Namespace) -> TransportConfig:
@@ -308,6 +309,13 @@ def build_parser() -> argparse.ArgumentParser:
         "access rules, every service its client as user 'instrument'; DIR holds the "
         "certificates and passwords (made by `afm secure init DIR` if missing). A "
         "controller joins with -m client -e tls/localhost:PORT -c DIR/controller.json5",
+    )
+    p.add_argument(
+        "--shm-mib",
+        type=int,
+        default=TransportConfig().shm_pool_mib,
+        metavar="MIB",
+        help="each service's Zenoh shared-memory pool, MiB; 0: off (default: %(default)s)",
     )
     p.add_argument("--model", metavar="PATH", help="inference model (default: the shipped one)")
     p.add_argument("--no-inference", action="store_true", help="do not start inference")

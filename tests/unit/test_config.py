@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 import pytest
 
 from afm_core.config import ConfigError, layered
@@ -64,3 +66,21 @@ def test_missing_or_broken_toml(tmp_path) -> None:
     bad.write_text("y = = 1")
     with pytest.raises(ConfigError, match="not valid TOML"):
         layered(SimParams, config=bad)
+
+
+def test_shared_memory_flag_reaches_the_zenoh_config() -> None:
+    """--shm-mib: 0 turns Zenoh's shared memory off; N sizes its pool."""
+    import json
+
+    from afm_core.transport import TransportConfig, zenoh_config
+    from services._runner import add_transport_args, transport_config
+
+    p = argparse.ArgumentParser()
+    add_transport_args(p)
+    off = zenoh_config(transport_config(p.parse_args(["--shm-mib", "0"])))
+    assert json.loads(off.get_json("transport/shared_memory/enabled")) is False
+    on = zenoh_config(transport_config(p.parse_args(["--shm-mib", "64"])))
+    assert json.loads(on.get_json("transport/shared_memory/enabled")) is True
+    pool = on.get_json("transport/shared_memory/transport_optimization/pool_size")
+    assert json.loads(pool) == 64 << 20
+    assert transport_config(p.parse_args([])).shm_pool_mib == TransportConfig().shm_pool_mib
