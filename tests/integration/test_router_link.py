@@ -6,10 +6,12 @@ emulator and the featurizer in two network namespaces joined only through the ro
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -193,6 +195,144 @@ def test_clients_through_router_survive_a_router_restart() -> None:
     finally:
         if watcher:
             watcher.close()
+        codes = stop_all(procs)
+    assert codes == {"router": 0, "fpga_sim": 0, "featurizer": 0}, errors(procs)
+
+
+# --- the featurizer's link cut, on a relay between it and the router ----------------------
+
+
+class LinkRelay:
+    """A TCP relay standing for the featurizer's network link to the router. ``down()``:
+    every connection reset and new ones refused (the cable pulled, the switch port dead);
+    ``stall()``: bytes stop moving but connections stay (a link that drops everything
+    silently); ``up()``: as before."""
+
+    def __init__(self, target_port: int) -> None:
+        self.target = target_port
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.linked = threading.Event()
+        self.linked.set()
+        self.moving = threading.Event()
+        self.moving.set()
+        self.lock = threading.Lock()
+        self.conns: list[socket.socket] = []
+        self.accepted = 0
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                c, _ = self.listener.accept()
+            except OSError:
+                return  # closed
+            if not self.linked.is_set():
+                c.close()
+                continue
+            try:
+                u = socket.create_connection(("127.0.0.1", self.target), 2)
+            except OSError:
+                c.close()
+                continue
+            with self.lock:
+                self.conns += [c, u]
+                self.accepted += 1
+            for a, b in ((c, u), (u, c)):
+                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+
+    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
+        try:
+            while True:
+                self.moving.wait()
+                data = src.recv(1 << 16)
+                if not data:
+                    break
+                self.moving.wait()
+                dst.sendall(data)
+        except OSError:
+            pass  # the other direction closed it, or down() did
+        finally:
+            src.close()
+            dst.close()
+
+    def down(self) -> None:
+        self.linked.clear()
+        with self.lock:
+            conns, self.conns = self.conns, []
+        linger_0 = struct.pack("ii", 1, 0)  # no lingering: what is in flight is gone
+        for c in conns:
+            with contextlib.suppress(OSError):  # already closed by its pump
+                c.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, linger_0)
+                c.shutdown(socket.SHUT_RDWR)  # wakes the pump blocked in recv
+            c.close()
+
+    def stall(self) -> None:
+        self.moving.clear()
+
+    def up(self) -> None:
+        self.moving.set()
+        self.linked.set()
+
+    def close(self) -> None:
+        self.listener.close()
+        self.down()
+
+
+@pytest.mark.slow
+def test_featurizer_link_down_5_s_reconnects_and_counts_the_lost_windows() -> None:
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    procs = {"router": spawn(router_cmd(ep))}
+    watcher = relay = None
+    try:
+        wait_port("127.0.0.1", port)
+        relay = LinkRelay(port)
+        cmds = client_cmds(ep)
+        procs["fpga_sim"] = spawn(cmds["fpga_sim"])
+        feat = cmds["featurizer"]
+        feat[feat.index(ep)] = f"tcp/127.0.0.1:{relay.port}"  # its link runs through the relay
+        procs["featurizer"] = spawn(feat)
+        watcher = Watcher(ep)
+        assert watcher.wait_for(lambda s: {"fpga_sim", "featurizer"} <= set(s.statuses), UP_S), (
+            errors(procs)
+        )
+        assert flowing(watcher, 60), "no windows through the relay"
+        assert watcher.counter("featurizer", "gaps") == 0
+
+        # the link down for 5 s: the featurizer's connection reset, reconnects refused
+        relay.down()
+        time.sleep(5.0)
+        during = watcher.windows()
+        relay.up()
+        assert watcher.wait_for(
+            lambda s: s.statuses["featurizer"].counters.get("gaps", 0) >= 1, 60
+        ), errors(procs)
+        assert relay.accepted >= 2, "the featurizer did not reconnect"
+        for name in ("samples_lost", "periods_lost", "windows_lost"):
+            assert watcher.counter("featurizer", name) > 0, (name, watcher.statuses["featurizer"])
+        assert watcher.wait_for(lambda s: s.count[keys.WINDOWS] > during + 50, 60)
+
+        # a stalled link for 5 s (nothing moves, nothing is reset): it resumes by itself,
+        # and whatever it cost is counted
+        gaps, lost = (
+            watcher.counter("featurizer", "gaps"),
+            watcher.counter("featurizer", "samples_lost"),
+        )
+        relay.stall()
+        time.sleep(5.0)
+        relay.up()
+        n = watcher.windows()
+        assert watcher.wait_for(lambda s: s.count[keys.WINDOWS] > n + 50, 60), errors(procs)
+        if watcher.counter("featurizer", "gaps") > gaps:
+            assert watcher.counter("featurizer", "samples_lost") > lost
+        for name in ("fpga_sim", "featurizer"):
+            assert procs[name].poll() is None, (name, errors(procs))
+    finally:
+        if watcher:
+            watcher.close()
+        if relay:
+            relay.close()
         codes = stop_all(procs)
     assert codes == {"router": 0, "fpga_sim": 0, "featurizer": 0}, errors(procs)
 
