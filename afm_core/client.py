@@ -12,7 +12,6 @@ Undecodable payloads are counted in ``rejected``, never raised.
 
 from __future__ import annotations
 
-import json
 import queue
 import threading
 from collections.abc import Callable, Iterator
@@ -94,14 +93,11 @@ class AlertClient:
                 yield msg
 
     def state(self, timeout: float = 10.0) -> m.ControlReply:
-        """The instrument's state (fpga_sim's control queryable, command ``state``)."""
-        replies = self.session.query(
-            keys.key(self.instrument, keys.CONTROL),
-            json.dumps({"command": "state"}).encode(),
-            timeout=timeout,
-        )
+        """The instrument's state (fpga_sim's read-only ``state`` queryable, which a
+        controller's access rules allow where they deny ``control``)."""
+        replies = self.session.query(keys.key(self.instrument, keys.STATE), b"", timeout=timeout)
         if not replies:
-            raise TimeoutError(f"no instrument answered on {keys.CONTROL} in {timeout} s")
+            raise TimeoutError(f"no instrument answered on {keys.STATE} in {timeout} s")
         return m.ControlReply.model_validate_json(replies[0])
 
     def close(self) -> None:

@@ -6,6 +6,7 @@
 | truth | JSON Truth, one per sweep step (simulation only) | fpga_sim |
 | run/start, run/stop | JSON RunStart / RunStop | fpga_sim |
 | control | JSON ControlRequest -> ControlReply (a queryable) | fpga_sim answers |
+| state | any query -> JSON ControlReply, read only (a queryable) | fpga_sim answers |
 | periods | binary PeriodScalars: every period of a chunk | featurizer |
 | windows | binary PeriodWindows: u and u-dot of every k-th period | featurizer |
 | pred | binary Forecast: the next period forecast after each analysed window | inference |
@@ -24,6 +25,7 @@ TRUTH = "truth"
 RUN_START = "run/start"
 RUN_STOP = "run/stop"
 CONTROL = "control"
+STATE = "state"  # read only: access rules can allow it where they deny control
 PERIODS = "periods"
 WINDOWS = "windows"
 PRED = "pred"

@@ -20,9 +20,9 @@ Every file that holds a secret is mode 0600. Sessions join the router as clients
 The rules (``access_rules``), default deny:
 - ``instrument`` may do everything on ``afm/**``: publish, subscribe, query, answer;
 - ``controller`` may subscribe to ``afm/*/alerts`` and ``afm/*/status/**`` and receive
-  them, nothing else: it cannot publish raw data, periods or windows, cannot query the
-  instrument's control queryable (a command and a state request share that key), and
-  cannot declare a queryable of its own;
+  them, and ask ``afm/*/state`` (read only), nothing else: it cannot publish raw data,
+  periods or windows, cannot query the instrument's ``control`` queryable (its
+  commands), and cannot declare a queryable of its own;
 - any other session matches no subject and gets nothing.
 
 Certificates are made with ``cryptography`` (the reference Python binding of OpenSSL's
@@ -87,6 +87,7 @@ def access_rules() -> dict:
     """The ``access_control`` section of the router's config (see the module docstring)."""
     prefix = keys.PREFIX
     read = [f"{prefix}/*/{keys.ALERTS}", f"{prefix}/*/{keys.STATUS}/**"]
+    state = [f"{prefix}/*/{keys.STATE}"]
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -112,6 +113,20 @@ def access_rules() -> dict:
                 "permission": "allow",
                 "key_exprs": read,
             },
+            {  # the read-only state queryable: its query in, the reply out
+                "id": "controller-ask-state",
+                "messages": ["query"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": state,
+            },
+            {
+                "id": "controller-state-reply",
+                "messages": ["reply"],
+                "flows": ["egress"],
+                "permission": "allow",
+                "key_exprs": state,
+            },
         ],
         "subjects": [
             {"id": "instrument", "usernames": ["instrument"]},
@@ -121,7 +136,12 @@ def access_rules() -> dict:
             {"id": "instrument", "rules": ["instrument-all"], "subjects": ["instrument"]},
             {
                 "id": "controller",
-                "rules": ["controller-subscribe", "controller-receive"],
+                "rules": [
+                    "controller-subscribe",
+                    "controller-receive",
+                    "controller-ask-state",
+                    "controller-state-reply",
+                ],
                 "subjects": ["controller"],
             },
         ],

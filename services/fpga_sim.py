@@ -113,6 +113,7 @@ class FpgaSim:
         self.state = "idle"
         self._commands: queue.Queue[tuple[m.ControlRequest, queue.Queue]] = queue.Queue()
         session.queryable(keys.key(inst, keys.CONTROL), self._on_query)
+        session.queryable(keys.key(inst, keys.STATE), self._on_state)
 
     # --- control -------------------------------------------------------------------
     def _on_query(self, payload: bytes) -> bytes:
@@ -130,6 +131,11 @@ class FpgaSim:
             return (
                 self._reply(False, "the service did not answer in 60 s").model_dump_json().encode()
             )
+
+    def _on_state(self, payload: bytes) -> bytes:
+        """Zenoh's thread: the state, read only (whatever the query carries)."""
+        self.counters["state_queries"] += 1
+        return self._reply(True).model_dump_json().encode()
 
     def _reply(self, ok: bool, error: str | None = None) -> m.ControlReply:
         return m.ControlReply(

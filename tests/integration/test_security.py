@@ -2,8 +2,9 @@
 
 Allowed and denied paths, each proved on a live router with the files `afm secure init`
 writes: the instrument identity does everything on afm/**; the controller receives alerts
-and status and nothing else, and what it publishes or asks reaches nobody; a session
-without the CA, without a user, or with a wrong password is refused.
+and status and may ask the read-only state, nothing else, and what it publishes or asks
+otherwise reaches nobody; a session without the CA, without a user, or with a wrong
+password is refused.
 """
 
 from __future__ import annotations
@@ -104,6 +105,7 @@ def test_controller_reads_alerts_and_status_and_can_do_nothing_else(secured) -> 
     to_b = Inbox(inst_b, every)
     to_a = Inbox(inst_a, every)
     inst_a.queryable(keys.key(INSTRUMENT, keys.CONTROL), lambda _: b'{"state": "running"}')
+    inst_a.queryable(keys.key(INSTRUMENT, keys.STATE), lambda _: b'{"state": "read only"}')
 
     pubs = {n: inst_a.publisher(keys.key(INSTRUMENT, n)) for n in names[:-1]}
     ctl_pubs = {n: ctl.publisher(keys.key(INSTRUMENT, n)) for n in ("raw", "periods", "alerts")}
@@ -122,6 +124,10 @@ def test_controller_reads_alerts_and_status_and_can_do_nothing_else(secured) -> 
         b'{"state": "running"}'
     ]
 
+    # allowed: the controller asks the read-only state
+    assert ctl.query(keys.key(INSTRUMENT, keys.STATE), b"", timeout=5) == [
+        b'{"state": "read only"}'
+    ]
     # denied: whatever the controller publishes or asks reaches no instrument session
     for p in ctl_pubs.values():
         p.put(b"forged by the controller")

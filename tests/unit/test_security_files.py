@@ -65,13 +65,23 @@ def test_controller_rules_read_only_alerts_and_status() -> None:
     policy = {p["id"]: p for p in acl["policies"]}["controller"]
     granted = [rules[r] for r in policy["rules"]]
     reads = {f"{keys.PREFIX}/*/{keys.ALERTS}", f"{keys.PREFIX}/*/{keys.STATUS}/**"}
-    for r in granted:
-        assert r["permission"] == "allow" and set(r["key_exprs"]) == reads
-    # what it may send in: subscriptions only; what it may get out: samples only
-    ingress = {msg for r in granted if "ingress" in r["flows"] for msg in r["messages"]}
-    egress = {msg for r in granted if "egress" in r["flows"] for msg in r["messages"]}
-    assert ingress == {"declare_subscriber"}
-    assert egress == {"put", "delete"}
+    state = {f"{keys.PREFIX}/*/{keys.STATE}"}
+
+    def allowed(flow: str, keys_: set[str]) -> set[str]:
+        return {
+            msg
+            for r in granted
+            if flow in r["flows"] and set(r["key_exprs"]) == keys_
+            for msg in r["messages"]
+        }
+
+    assert all(r["permission"] == "allow" for r in granted)
+    assert all(set(r["key_exprs"]) in (reads, state) for r in granted)
+    # alerts and status: subscriptions in, samples out; state: a query in, its reply out
+    assert allowed("ingress", reads) == {"declare_subscriber"}
+    assert allowed("egress", reads) == {"put", "delete"}
+    assert allowed("ingress", state) == {"query"}
+    assert allowed("egress", state) == {"reply"}
 
 
 def test_router_config_is_one_zenoh_accepts(tmp_path) -> None:
