@@ -224,6 +224,14 @@ def test_afm_up_secure_runs_the_pipeline_for_a_read_only_controller(tmp_path) ->
         st = m.decode(to_ctl.payloads("status/featurizer")[-1], expect=m.Status).msg
         assert st.service == "featurizer"
         assert to_ctl.payloads("raw") == [], "the controller received raw data"
+        from afm_core.client import AlertClient
+
+        client = AlertClient(ctl)  # the controller's API on its own session
+        assert client.state(timeout=10).state == "running"
+        client.close()
+        ctl_control = ctl.query(keys.key(INSTRUMENT, keys.CONTROL), b'{"command": "stop"}', 3)
+        assert ctl_control == [], "a controller's command reached the instrument"
+        assert inst.query(keys.key(INSTRUMENT, keys.CONTROL), b'{"command": "state"}', 10)
     finally:
         for s in sessions:
             s.close()
