@@ -26,7 +26,7 @@ from collections import Counter
 from afm_core import keys
 from afm_core.transport import Session, TransportConfig
 from replay import mcap_io
-from services._runner import Stopper, add_transport_args, setup_logging, transport_config
+from services._runner import Stopper, add_transport_args, service_cli
 
 log = logging.getLogger("afm.replay")
 
@@ -136,17 +136,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.log_level)
-    try:
-        if args.as_instrument:
-            keys.check_instrument(args.as_instrument)
-        transport = transport_config(args)
-    except ValueError as exc:
-        print(f"replay: error: {exc}", file=sys.stderr)
-        return 2
-    return main(
-        args.file, transport, args.rate, args.loop, args.topics, args.as_instrument, args.wait_s
+    return service_cli(
+        "replay",
+        build_parser(),
+        argv,
+        lambda a: a.as_instrument and keys.check_instrument(a.as_instrument),
+        lambda a, _, transport: main(
+            a.file, transport, a.rate, a.loop, a.topics, a.as_instrument, a.wait_s
+        ),
     )
 
 

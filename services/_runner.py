@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import sys
 import threading
 import time
 from collections import Counter
@@ -122,6 +123,30 @@ def transport_config(args: argparse.Namespace, hub: bool = False) -> TransportCo
     )
 
 
+def service_cli(
+    name: str,
+    parser: argparse.ArgumentParser,
+    argv: list[str] | None,
+    build: Callable[[argparse.Namespace], object],
+    run: Callable[[argparse.Namespace, object, TransportConfig], int],
+    hub: bool = False,
+    refused: tuple[type[Exception], ...] = (ValueError,),
+) -> int:
+    """Every service's ``cli()``: parse ``argv``, set up logging, ``build`` the settings
+    from the flags and the transport; a refused configuration (``refused``) is printed
+    and exits 2, which ``afm up`` does not restart; else ``run(args, settings,
+    transport)``."""
+    args = parser.parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        settings = build(args)
+        transport = transport_config(args, hub=hub)
+    except refused as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
+    return run(args, settings, transport)
+
+
 def setup_logging(level: str) -> None:
     logging.basicConfig(
         level=getattr(logging, level), format="%(asctime)s %(name)s %(levelname)s %(message)s"
@@ -177,6 +202,13 @@ class StatusBeat:
     def start(self) -> StatusBeat:
         self._thread.start()
         return self
+
+    def __enter__(self) -> StatusBeat:
+        """``with StatusBeat(...):`` beats while the block runs."""
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
 
     def beat(self) -> m.Status:
         now = time.monotonic()

@@ -12,7 +12,7 @@ import threading
 from afm_core import messages as m
 from afm_core.client import AlertClient
 from afm_core.transport import TransportConfig
-from services._runner import Stopper, add_transport_args, setup_logging, transport_config
+from services._runner import Stopper, add_transport_args, service_cli
 
 
 def main(
@@ -66,14 +66,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.log_level)
-    try:
-        transport = transport_config(args)
-    except ValueError as exc:
-        print(f"alerts: error: {exc}", file=sys.stderr)
-        return 2
-    return main(transport, args.instrument, args.modes, args.state, args.count)
+    return service_cli(
+        "alerts",
+        build_parser(),
+        argv,
+        lambda a: None,
+        lambda a, _, transport: main(transport, a.instrument, a.modes, a.state, a.count),
+    )
 
 
 if __name__ == "__main__":

@@ -20,8 +20,7 @@ from services._runner import (
     StatusBeat,
     Stopper,
     add_transport_args,
-    setup_logging,
-    transport_config,
+    service_cli,
 )
 
 log = logging.getLogger("afm.featurizer")
@@ -53,19 +52,18 @@ def serve(
 def main(config: FeaturizerConfig, instrument: str, transport: TransportConfig) -> int:
     stopper = Stopper()
     node = FeaturizerNode(config, on_reject=RejectLog(log, "chunk"))
-    with Session(transport) as session:
-        beat = StatusBeat(
+    with (
+        Session(transport) as session,
+        StatusBeat(
             session,
             instrument,
             SERVICE,
             lambda: node.counters,
             lambda: "running",
             lambda: node.run_id,
-        ).start()
-        try:
-            return serve(node, session, instrument, stopper)
-        finally:
-            beat.stop()
+        ),
+    ):
+        return serve(node, session, instrument, stopper)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -96,15 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.log_level)
-    try:
-        config = FeaturizerConfig(points_per_period=args.points, thin=args.thin, n_bins=args.bins)
-        transport = transport_config(args)
-    except ValueError as exc:
-        print(f"featurizer: error: {exc}", file=sys.stderr)
-        return 2
-    return main(config, args.instrument, transport)
+    return service_cli(
+        "featurizer",
+        build_parser(),
+        argv,
+        lambda a: FeaturizerConfig(points_per_period=a.points, thin=a.thin, n_bins=a.bins),
+        lambda a, config, transport: main(config, a.instrument, transport),
+    )
 
 
 if __name__ == "__main__":

@@ -30,8 +30,7 @@ from services._runner import (
     StatusBeat,
     Stopper,
     add_transport_args,
-    setup_logging,
-    transport_config,
+    service_cli,
 )
 
 log = logging.getLogger("afm.fpga_sim")
@@ -350,30 +349,27 @@ def main(settings: FpgaSimSettings, transport: TransportConfig, quiet: bool = Fa
         return 0
     with Session(transport) as session:
         svc = FpgaSim(settings, session, Pacer(settings.pace), table)
-        beat = StatusBeat(
+        with StatusBeat(
             session,
             settings.instrument,
             SERVICE,
             lambda: svc.counters,
             lambda: svc.state,
             lambda: svc.run_id,
-        ).start()
-        try:
+        ):
             return svc.serve(stopper)
-        finally:
-            beat.stop()
 
 
 def cli(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.log_level)
-    try:
-        settings = settings_from_args(args)
-        transport = transport_config(args, hub=True)
-    except (ConfigError, ValueError) as exc:
-        print(f"fpga_sim: error: {exc}", file=sys.stderr)
-        return 2
-    return main(settings, transport, args.quiet)
+    return service_cli(
+        "fpga_sim",
+        build_parser(),
+        argv,
+        settings_from_args,
+        lambda a, settings, transport: main(settings, transport, a.quiet),
+        hub=True,
+        refused=(ConfigError, ValueError),
+    )
 
 
 if __name__ == "__main__":

@@ -23,8 +23,7 @@ from services._runner import (
     StatusBeat,
     Stopper,
     add_transport_args,
-    setup_logging,
-    transport_config,
+    service_cli,
 )
 
 log = logging.getLogger("afm.inference")
@@ -124,8 +123,9 @@ def main(
         print(f"inference: error: cannot use the model: {exc}", file=sys.stderr)
         return 2
     log.info("model ready: %s", node.describe())
-    with Session(transport) as session:
-        beat = StatusBeat(
+    with (
+        Session(transport) as session,
+        StatusBeat(
             session,
             instrument,
             SERVICE,
@@ -133,11 +133,9 @@ def main(
             lambda: "running",
             lambda: node.run_id,
             gauges=node.gauges,
-        ).start()
-        try:
-            return serve(node, session, instrument, stopper, slow_ms)
-        finally:
-            beat.stop()
+        ),
+    ):
+        return serve(node, session, instrument, stopper, slow_ms)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -207,30 +205,32 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def config_from_args(args: argparse.Namespace) -> InferenceConfig:
+    return InferenceConfig(
+        model_path=args.model,
+        batch=args.batch,
+        batch_ms=args.batch_ms,
+        queue=args.queue,
+        forecast_every=args.forecast_every,
+        debounce=DebounceConfig(
+            windows=args.debounce,
+            threshold_on=args.threshold_on,
+            threshold_off=args.threshold_off,
+            hysteresis=args.hysteresis,
+        ),
+        source_mode2=args.source_mode2,
+        source_mode3=args.source_mode3,
+    )
+
+
 def cli(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.log_level)
-    try:
-        config = InferenceConfig(
-            model_path=args.model,
-            batch=args.batch,
-            batch_ms=args.batch_ms,
-            queue=args.queue,
-            forecast_every=args.forecast_every,
-            debounce=DebounceConfig(
-                windows=args.debounce,
-                threshold_on=args.threshold_on,
-                threshold_off=args.threshold_off,
-                hysteresis=args.hysteresis,
-            ),
-            source_mode2=args.source_mode2,
-            source_mode3=args.source_mode3,
-        )
-        transport = transport_config(args)
-    except ValueError as exc:
-        print(f"inference: error: {exc}", file=sys.stderr)
-        return 2
-    return main(config, args.instrument, transport, args.slow_ms, args.threads)
+    return service_cli(
+        "inference",
+        build_parser(),
+        argv,
+        config_from_args,
+        lambda a, config, transport: main(config, a.instrument, transport, a.slow_ms, a.threads),
+    )
 
 
 if __name__ == "__main__":

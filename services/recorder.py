@@ -39,8 +39,7 @@ from services._runner import (
     StatusBeat,
     Stopper,
     add_transport_args,
-    setup_logging,
-    transport_config,
+    service_cli,
 )
 
 log = logging.getLogger("afm.recorder")
@@ -329,14 +328,13 @@ def main(settings: RecorderSettings, instrument: str, transport: TransportConfig
     }
     rec = Recorder(settings, instrument, metadata)
     finish_torn(Path(settings.out), rec.counters)
-    with Session(transport) as session:
-        beat = StatusBeat(session, instrument, SERVICE, rec.counts, lambda: rec.state).start()
+    with (
+        Session(transport) as session,
+        StatusBeat(session, instrument, SERVICE, rec.counts, lambda: rec.state),
+    ):
         for name in settings.names:
             session.subscribe(keys.key(instrument, name), rec.intake.put)
-        try:
-            rec.run(stopper)
-        finally:
-            beat.stop()
+        rec.run(stopper)
     rec.drain_and_close()  # the session is closed: nothing more arrives
     counts = rec.counts()
     log.info("recorded: %s", json.dumps(counts, sort_keys=True))
@@ -391,27 +389,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def settings_from_args(args: argparse.Namespace) -> RecorderSettings:
+    return RecorderSettings(
+        out=args.out,
+        names=args.keys,
+        raw=args.raw,
+        compression_raw=args.compression_raw,
+        compression_json=args.compression_json,
+        chunk_mb=args.chunk_mb,
+        max_chunk_s=args.max_chunk_s,
+        rotate_mb=args.rotate_mb,
+        rotate_s=args.rotate_s,
+        buffer_mb=args.buffer_mb,
+    )
+
+
 def cli(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.log_level)
-    try:
-        settings = RecorderSettings(
-            out=args.out,
-            names=args.keys,
-            raw=args.raw,
-            compression_raw=args.compression_raw,
-            compression_json=args.compression_json,
-            chunk_mb=args.chunk_mb,
-            max_chunk_s=args.max_chunk_s,
-            rotate_mb=args.rotate_mb,
-            rotate_s=args.rotate_s,
-            buffer_mb=args.buffer_mb,
-        )
-        transport = transport_config(args)
-    except ValueError as exc:
-        print(f"recorder: error: {exc}", file=sys.stderr)
-        return 2
-    return main(settings, args.instrument, transport)
+    return service_cli(
+        "recorder",
+        build_parser(),
+        argv,
+        settings_from_args,
+        lambda a, settings, transport: main(settings, a.instrument, transport),
+    )
 
 
 if __name__ == "__main__":

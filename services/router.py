@@ -55,15 +55,14 @@ def main(transport: TransportConfig, instrument: str, interval: float = 1.0) -> 
     watch = SessionWatch()
     with Session(transport) as session:
         log.info("router %s listening on %s", session.zid, ", ".join(transport.listen))
-        beat = StatusBeat(
+        with StatusBeat(
             session,
             instrument,
             SERVICE,
             lambda: watch.counters,
             lambda: "running",
             gauges=watch.gauges,
-        ).start()
-        try:
+        ):
             while not stopper.stopped:
                 joined, left = watch.update(session.connected())
                 for z, k in joined.items():
@@ -78,8 +77,6 @@ def main(transport: TransportConfig, instrument: str, interval: float = 1.0) -> 
                         ", ".join(f"{int(g[k + 's'])} {k}s" for k in KINDS),
                     )
                 stopper.wait(interval)
-        finally:
-            beat.stop()
     return 0
 
 
