@@ -257,8 +257,9 @@ def init_secure_dir(
         raise FileExistsError(f"{sd.path} already holds a secured network (force to remake it)")
     if not hosts:
         raise ValueError("the router certificate needs at least one host name or address")
-    sd.path.mkdir(parents=True, exist_ok=True)
-    os.chmod(sd.path, 0o700)
+    if not sd.path.exists():  # a folder given that exists keeps its mode (the files are 0600)
+        sd.path.mkdir(parents=True, mode=0o700)
+        os.chmod(sd.path, 0o700)  # mkdir's mode passes through the umask
     d = sd.path.resolve()
     seen = Path(seen_at) if seen_at else d
     _certificates(d, tuple(hosts))
