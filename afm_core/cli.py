@@ -506,7 +506,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="make a CA, the router's TLS certificate, passwords and Zenoh config files",
         description="Writes into DIR: ca.pem, router.pem (+ keys), users.txt, router.json5 "
         "(TLS listener, users, access rules: 'instrument' may do everything on afm/**, "
-        "'controller' may only subscribe to alerts and status, anyone else gets nothing), "
+        "'controller' may only subscribe to alerts and status and ask the read-only "
+        "state, anyone else gets nothing), "
         "instrument.json5 and controller.json5 for the clients. Secrets are mode 0600.",
         epilog="Then: afm router -l tls/0.0.0.0:7447 -c DIR/router.json5 on the router host; "
         "every service with -m client -e tls/HOST:7447 -c DIR/instrument.json5; a controller "
