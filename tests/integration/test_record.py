@@ -162,9 +162,9 @@ def test_a_live_run_is_recorded_byte_for_byte(live) -> None:
 #: a replayed message arrives within these of its original spacing (÷ rate), counted from
 #: the first message, over a recording of several seconds. Measured on this 2-core
 #: machine: quiet, max 0.015-0.026 s; with other work at load 6-10, single stalls of up
-#: to 0.72 s and a spread (p95) up to 0.21 s, once 0.62 s. Replay at rate 2 or max would
-#: be seconds off.
-REPLAY_LAG_TOLERANCE_S = 0.5
+#: to 0.72 s and a spread (p95) up to 0.21 s, once 0.62 s, and once a median lag of
+#: 0.504 s. Replay at rate 2 or max would be seconds off (a median near -1.5 s).
+REPLAY_LAG_TOLERANCE_S = 1.0
 REPLAY_SPREAD_P95_S = 0.8
 REPLAY_MAX_TOLERANCE_S = 1.0
 

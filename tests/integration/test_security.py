@@ -189,10 +189,11 @@ def test_afm_up_secure_runs_the_pipeline_for_a_read_only_controller(tmp_path) ->
     router; a controller gets every service's status and no raw data."""
     port = int(free_endpoint().rsplit(":", 1)[1])
     net = tmp_path / "net"
+    log = open(tmp_path / "up.err", "w+")  # noqa: SIM115 (a file: a pipe could fill and block)
     proc = subprocess.Popen(
         [sys.executable, "-m", "afm_core.cli", "up", "--secure", str(net), "--port", str(port)],
         stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
+        stderr=log,
         text=True,
     )
     sessions: list[Session] = []
@@ -238,10 +239,12 @@ def test_afm_up_secure_runs_the_pipeline_for_a_read_only_controller(tmp_path) ->
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
         try:
-            _, err = proc.communicate(timeout=60)
+            proc.wait(timeout=60)
         except subprocess.TimeoutExpired:
             proc.kill()
-            _, err = proc.communicate()
+            proc.wait()
+    log.seek(0)
+    err = log.read()
     assert proc.returncode == 0, err[-3000:]
     assert not re.search(r"Traceback", err), err[-3000:]
     assert os.path.isfile(net / "router.json5")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import tempfile
 import threading
 import time
 from collections import Counter
@@ -72,7 +73,18 @@ class Listener:
 
 
 def start(cmd: list[str]) -> subprocess.Popen:
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    """Stdout a pipe (the tests read it); stderr a file, ``log_of(p)``: a pipe nobody
+    reads fills at 64 KiB and blocks the service mid-write, which looks like a hang on
+    stop (seen once: fpga_sim did not exit in 20 s of SIGTERM)."""
+    log = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 (closed with the process)
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True)
+    p.log = log
+    return p
+
+
+def log_of(p: subprocess.Popen) -> str:
+    p.log.seek(0)
+    return p.log.read()
 
 
 def stop(proc: subprocess.Popen) -> int:
@@ -138,7 +150,7 @@ def test_every_period_accounted_for_across_processes(pipeline) -> None:
     # before it carries anything (seen in CI: 0 of 80, where alone 78 of 80)
     assert 0 <= status.counters["raw_via_shm"] <= len(raw)
     for name, proc in procs.items():
-        assert stop(proc) == 0, (name, proc.stderr.read())
+        assert stop(proc) == 0, (name, log_of(proc)[-3000:])
 
 
 @pytest.mark.parametrize("pipeline", [["--drop-chunk", "7"]], indirect=True)
