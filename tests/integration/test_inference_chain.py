@@ -15,7 +15,7 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.bench import stream_commands
 from afm_core.model.predictor import DEFAULT_MODEL
-from tests.integration.test_stream import Listener, free_endpoint, start, stop
+from tests.integration.test_stream import Listener, free_endpoint, log_of, start, stop
 from tests.unit.test_inference import build_tiny_model
 
 # dataset1, y = 0.0063, forward from below the tapping branch (0.990) past its end: mode 2
@@ -180,7 +180,8 @@ def test_a_stream_of_other_windows_is_refused_with_a_clear_message(small_model) 
             lambda s: {"fpga_sim", "featurizer", "inference"} <= set(s.statuses), 90
         )
         assert listener.control(command="start").ok
-        _, err = inf.communicate(timeout=60)
+        inf.communicate(timeout=60)
+        err = log_of(inf)
         assert inf.returncode == 2
         assert "the model reads 300 points" in err and "carries 200" in err, err
     finally:

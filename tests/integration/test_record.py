@@ -17,7 +17,7 @@ from afm_core import keys
 from afm_core.bench import stream_commands
 from afm_core.transport import Session, TransportConfig
 from replay import mcap_io
-from tests.integration.test_stream import SWEEP, free_endpoint, start, stop
+from tests.integration.test_stream import SWEEP, free_endpoint, log_of, start, stop
 
 RECORDER = [sys.executable, "-m", "services.recorder", "--log-level", "WARNING"]
 
@@ -122,8 +122,8 @@ def test_a_live_run_is_recorded_byte_for_byte(live) -> None:
     tap, procs, _ = live
     _run_to_the_end(tap)
     rc = stop(procs["recorder"])
-    out, err = procs["recorder"].communicate()
-    assert rc == 0, err
+    out, _ = procs["recorder"].communicate()
+    assert rc == 0, log_of(procs["recorder"])[-3000:]
     final = json.loads(out.strip().splitlines()[-1])
     (path,) = final["paths"]
     recorded = defaultdict(list)
