@@ -37,7 +37,7 @@ import threading
 import time
 import zlib
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterator, MutableMapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -794,6 +794,18 @@ def recover(
     )
 
 
+def count_seq_step(counts: MutableMapping[str, int], last: int, seq: int) -> None:
+    """One step of a publisher's sequence numbers, counted the one way ``afm inspect``
+    and the recorder count it: a hole (``seq_gaps``, ``seq_missing``), a restart at 0
+    (``seq_restarts``) or a step back (``seq_out_of_order``)."""
+    step = seq - last
+    if step > 1:
+        counts["seq_gaps"] += 1
+        counts["seq_missing"] += step - 1
+    elif step <= 0:
+        counts["seq_restarts" if seq == 0 else "seq_out_of_order"] += 1
+
+
 def summarize(path: str | Path) -> dict:
     """What ``afm inspect`` prints: topics with counts, rates and sequence gaps, duration,
     metadata, and whether the file is complete (a crashed file is read up to its tear)."""
@@ -816,12 +828,7 @@ def summarize(path: str | Path) -> dict:
                 "seq_out_of_order": 0,
             }
         else:
-            step = msg.sequence - c["seq_last"]
-            if step > 1:
-                c["seq_gaps"] += 1
-                c["seq_missing"] += step - 1
-            elif step <= 0:
-                c["seq_restarts" if msg.sequence == 0 else "seq_out_of_order"] += 1
+            count_seq_step(c, c["seq_last"], msg.sequence)
             c["seq_last"] = msg.sequence
         c["messages"] += 1
         c["bytes"] += len(msg.data)

@@ -174,21 +174,16 @@ class Recorder:
             self._write_failed(exc, 0 if taken else 1)
 
     def _track(self, key: str, info: mcap_io.Peek) -> None:
-        """What never reached the recorder, from each key's sequence numbers:
-        ``seq_missing`` (holes within a run), ``messages_before_join`` (a key first seen
-        mid-run: the recorder started, or restarted, late), ``seq_restarts`` (its
-        publisher restarted within the run)."""
+        """What never reached the recorder, from each key's sequence numbers, counted as
+        ``afm inspect`` counts a file (``mcap_io.count_seq_step``: holes within a run,
+        restarts, steps back), and ``messages_before_join`` (a key first seen mid-run:
+        the recorder started, or restarted, late)."""
         prev = self._last_seq.get(key)
         self._last_seq[key] = (info.run_id, info.seq)
-        if prev is None or prev[0] != info.run_id:
-            if prev is None and info.seq > 0:
-                self.counters["messages_before_join"] += info.seq
-            return
-        step = info.seq - prev[1]
-        if step > 1:
-            self.counters["seq_missing"] += step - 1
-        elif step <= 0:
-            self.counters["seq_restarts" if info.seq == 0 else "seq_out_of_order"] += 1
+        if prev is None and info.seq > 0:
+            self.counters["messages_before_join"] += info.seq
+        elif prev is not None and prev[0] == info.run_id:
+            mcap_io.count_seq_step(self.counters, prev[1], info.seq)
 
     def _note_run(self, payload: bytes) -> None:
         """A run's start, as a metadata record too (config and software version)."""
@@ -296,15 +291,16 @@ def finish_torn(out: Path, counters: Counter[str]) -> list[Path]:
             log.error("cannot finish %s, left as it is: %s", path, exc)
             tmp.unlink(missing_ok=True)
             continue
+        torn = report.source_bytes - report.salvaged_bytes
         counters["files_recovered"] += 1
         counters["messages_recovered"] += report.messages
-        counters["bytes_torn"] += report.source_bytes - report.salvaged_bytes
+        counters["bytes_torn"] += torn
         log.warning(
             "finished %s, left unfinished by a recorder that died: %d messages kept, "
             "%d torn bytes lost",
             path.name,
             report.messages,
-            report.source_bytes - report.salvaged_bytes,
+            torn,
         )
         done.append(path)
     return done
