@@ -95,58 +95,55 @@ class Child:
             return self.proc.wait()
 
 
-def joins(args: argparse.Namespace, hub: bool = False) -> list[str]:
-    """How a child joins the network. Plain: peers on loopback, fpga_sim (``hub``)
-    listening on ``--port``. ``--secure``: clients of the router over TLS, as the
+def secure_client(args: argparse.Namespace) -> tuple[str, str]:
+    """(endpoint, config file) a session of ``--secure`` joins the router with, as the
     ``instrument`` user."""
-    shm = ["--shm-mib", str(args.shm_mib)]
+    cfg = SecureDir(Path(args.secure)).client_config("instrument")
+    return f"tls/localhost:{args.port}", str(cfg)
+
+
+def service(args: argparse.Namespace, module: str, *flags: str, hub: bool = False) -> list[str]:
+    """A child's command line: how it joins the network (plain: peers on loopback,
+    fpga_sim, the ``hub``, listening on ``--port``; ``--secure``: clients of the router
+    over TLS), then ``flags``, the instrument and the log level."""
     if args.secure:
-        cfg = str(SecureDir(Path(args.secure)).client_config("instrument"))
-        return ["-m", "client", "-e", f"tls/localhost:{args.port}", "-c", cfg, *shm]
-    return ["-l" if hub else "-e", f"tcp/127.0.0.1:{args.port}", *shm]
+        endpoint, cfg = secure_client(args)
+        join = ["-m", "client", "-e", endpoint, "-c", cfg]
+    else:
+        join = ["-l" if hub else "-e", f"tcp/127.0.0.1:{args.port}"]
+    common = ["--shm-mib", str(args.shm_mib), "-i", args.instrument, "--log-level", args.log_level]
+    return [sys.executable, "-m", f"services.{module}", *join, *flags, *common]
 
 
 def own_transport(args: argparse.Namespace) -> TransportConfig:
     """The session ``afm up`` reads the services' status with."""
     if args.secure:
-        cfg = str(SecureDir(Path(args.secure)).client_config("instrument"))
-        return TransportConfig(
-            mode="client", connect=[f"tls/localhost:{args.port}"], config_file=cfg
-        )
+        endpoint, cfg = secure_client(args)
+        return TransportConfig(mode="client", connect=[endpoint], config_file=cfg)
     return TransportConfig(connect=[f"tcp/127.0.0.1:{args.port}"], listen=["tcp/127.0.0.1:0"])
 
 
-def router_child(args: argparse.Namespace) -> Child:
-    """The TLS router of ``--secure`` (its access rules are in the router config)."""
-    cfg = str(SecureDir(Path(args.secure)).router_config)
-    listen = f"tls/127.0.0.1:{args.port}"
-    argv = [sys.executable, "-m", "services.router", "-l", listen, "-c", cfg]
-    return Child("router", [*argv, "-i", args.instrument, "--log-level", args.log_level])
-
-
 def children(args: argparse.Namespace) -> list[Child]:
-    common = ["-i", args.instrument, "--log-level", args.log_level]
-    fpga = [
-        sys.executable,
-        "-m",
-        "services.fpga_sim",
-        *joins(args, hub=True),
-        "--pace",
-        args.pace,
-        "-q",
-        "--preset",
-        args.preset,
-        *common,
-    ]
+    """Every child, in the order they start (and stop in reverse): the router of
+    ``--secure`` (the others are its clients), the recorder (it records the others' whole
+    lives), fpga_sim, featurizer, inference."""
+    kids = []
+    if args.secure:
+        cfg = str(SecureDir(Path(args.secure)).router_config)
+        router = ["-m", "services.router", "-l", f"tls/127.0.0.1:{args.port}", "-c", cfg]
+        common = ["-i", args.instrument, "--log-level", args.log_level]
+        kids.append(Child("router", [sys.executable, *router, *common]))
+    if args.record:
+        rec = service(args, "recorder", "--out", args.record, "--raw", args.record_raw)
+        kids.append(Child("recorder", rec))
+    fpga = ["--pace", args.pace, "-q", "--preset", args.preset]
     if args.y is not None:
         fpga += ["--y", str(args.y)]
-    feat = [sys.executable, "-m", "services.featurizer", *joins(args), *common]
-    kids = [Child("fpga_sim", fpga), Child("featurizer", feat)]
+    kids.append(Child("fpga_sim", service(args, "fpga_sim", *fpga, hub=True)))
+    kids.append(Child("featurizer", service(args, "featurizer")))
     if args.model or (not args.no_inference and default_model_exists()):
-        inf = [sys.executable, "-m", "services.inference", *joins(args), *common]
-        if args.model:
-            inf += ["--model", args.model]
-        kids.append(Child("inference", inf))
+        model = ["--model", args.model] if args.model else []
+        kids.append(Child("inference", service(args, "inference", *model)))
     elif not args.no_inference:
         log.warning("no shipped model in this installation: inference not started (--model)")
     return kids
@@ -222,21 +219,12 @@ class StatusLine:
 def main(args: argparse.Namespace) -> int:
     stopper = Stopper()
     kids = children(args)
-    if args.record:  # first to start, last to stop: it records the others' whole lives
-        rec = [sys.executable, "-m", "services.recorder", *joins(args), "--out", args.record]
-        rec += ["--raw", args.record_raw]
-        common = ["-i", args.instrument, "--log-level", args.log_level]
-        kids.insert(0, Child("recorder", [*rec, *common]))
-    if args.secure:  # the router before everything: the others are its clients
-        kids.insert(0, router_child(args))
-        kids[0].start()
-        if not wait_listening("127.0.0.1", args.port, 60.0, kids[0]):
-            print(f"afm up: error: the router did not listen on {args.port}", file=sys.stderr)
-            kids[0].stop()
-            return 1
     for k in kids:
-        if k.proc is None:
-            k.start()
+        k.start()
+        if k.name == "router" and not wait_listening("127.0.0.1", args.port, 60.0, k):
+            print(f"afm up: error: the router did not listen on {args.port}", file=sys.stderr)
+            k.stop()
+            return 1
     status = StatusLine()
     failed: list[Child] = []
     t0 = time.monotonic()
