@@ -29,6 +29,8 @@ from afm_core.features.node import FeaturizerConfig, FeaturizerNode
 from afm_core.inference import InferenceConfig, InferenceNode
 from replay import mcap_io
 from tests.unit.test_inference import build_tiny_model
+from tests.unit.test_inference import windows_payload as inference_windows_payload
+from tests.unit.test_messages import raw_chunk
 
 # extreme values overflow float arithmetic on purpose (inf and NaN in arrays are data)
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -65,21 +67,7 @@ def _env(seq: int = 0, run_id: str = "r1") -> dict:
 
 
 def _raw(n: int):
-    n += 1
-    msg = m.RawChunk.make(
-        **_env(),
-        first_sample=0,
-        n_samples=n,
-        sample_rate_hz=250e6,
-        adc_bits=14,
-        volts_per_lsb=1 / 8192,
-        nm_per_volt=20.0,
-        drive_frequency_hz=166e3,
-        drive_phase_rad=0.5,
-        drive_amplitude_nm=0.063,
-        sweep_step=0,
-    )
-    return msg, {"samples": (np.arange(n) % 2000 - 1000).astype(np.int16)}
+    return raw_chunk(n + 1, seq=0, t_ns=1_000, first_sample=0)
 
 
 def _scalars(n: int):
@@ -767,30 +755,17 @@ def _cosines(w: int) -> np.ndarray:
 def windows_payload(
     seq: int, index, windows=None, points: int = POINTS, freq=F_HZ, t_ns: int = 1000, start=None
 ) -> bytes:
-    index = np.asarray(index, np.int64)
-    w = len(index)
-    msg = m.PeriodWindows.make(
-        instrument="sim0",
+    """``test_inference.windows_payload`` with cosine windows by default."""
+    windows = _cosines(len(index))[:, :, :points] if windows is None else windows
+    return inference_windows_payload(
+        seq,
+        index,
         run_id="r1",
-        seq=seq,
         t_ns=t_ns,
-        source_seq=seq,
-        n_windows=w,
-        points_per_period=points,
-        thin=10,
-        derivative="test",
-    )
-    windows = _cosines(w)[:, :, :points] if windows is None else windows
-    return bytes(
-        m.encode(
-            msg,
-            {
-                "period_index": index,
-                "start_sample": index * FS / F_HZ if start is None else start,
-                "drive_frequency_hz": np.broadcast_to(np.asarray(freq, float), (w,)),
-                "windows": windows,
-            },
-        )
+        points=points,
+        start_sample=start,
+        windows=windows,
+        freq=freq,
     )
 
 

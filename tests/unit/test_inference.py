@@ -88,6 +88,7 @@ def windows_payload(
     points: int = POINTS,
     start_sample=None,
     windows=None,
+    freq=F_HZ,
 ) -> bytes:
     """A PeriodWindows payload of periods ``period_index`` (periods of FS / F_HZ samples)."""
     index = np.asarray(period_index, np.int64)
@@ -114,7 +115,7 @@ def windows_payload(
             {
                 "period_index": index,
                 "start_sample": start,
-                "drive_frequency_hz": np.full(w, F_HZ),
+                "drive_frequency_hz": np.broadcast_to(np.asarray(freq, float), (w,)),
                 "windows": windows,
             },
         )
