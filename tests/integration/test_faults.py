@@ -20,6 +20,7 @@ import pytest
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.transport import Session, TransportConfig, free_endpoint
+from tests.helpers import poll
 
 INSTRUMENT = "sim0"
 
@@ -55,12 +56,8 @@ class Watch:
             self.status[st.service] = st
 
     def until(self, predicate, timeout: float, what: str) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                if predicate(self):
-                    return
-            time.sleep(0.1)
+        if poll(lambda: predicate(self), timeout, 0.1, self.lock):
+            return
         with self.lock:
             seen = {s: (st.uptime_s, st.counters) for s, st in self.status.items()}
         raise AssertionError(f"{what}: not within {timeout} s; seen {seen}, {self.count}")

@@ -15,7 +15,8 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.bench import stream_commands
 from afm_core.model.predictor import DEFAULT_MODEL
-from tests.integration.test_stream import Listener, free_endpoint, log_of, start, stop
+from tests.helpers import log_of
+from tests.integration.test_stream import Listener, free_endpoint, start, stop
 from tests.unit.test_inference import build_tiny_model
 
 # dataset1, y = 0.0063, forward from below the tapping branch (0.990) past its end: mode 2

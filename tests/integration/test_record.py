@@ -17,7 +17,8 @@ from afm_core import keys
 from afm_core.bench import stream_commands
 from afm_core.transport import Session, TransportConfig
 from replay import mcap_io
-from tests.integration.test_stream import SWEEP, free_endpoint, log_of, start, stop
+from tests.helpers import log_of, poll
+from tests.integration.test_stream import SWEEP, free_endpoint, start, stop
 
 RECORDER = [sys.executable, "-m", "services.recorder", "--log-level", "WARNING"]
 
@@ -51,12 +52,7 @@ class Tap:
             return json.loads(got[-1]) if got else {}
 
     def wait_for(self, predicate, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if predicate(self):
-                return True
-            time.sleep(0.02)
-        return False
+        return poll(lambda: predicate(self), timeout, 0.02)
 
     def control(self, command: str) -> None:
         reply = self.session.query(

@@ -14,7 +14,6 @@ import socket
 import struct
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections import Counter
@@ -24,6 +23,8 @@ import pytest
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.transport import Session, TransportConfig, free_endpoint
+from tests import helpers
+from tests.helpers import poll
 
 PY = sys.executable
 #: a slow, paced stream (25 MS/s, 380 chunks/s): two shared cores keep up with it, so a
@@ -66,11 +67,7 @@ def wait_port(host: str, port: int, timeout: float = 60) -> None:
 
 
 def spawn(cmd: list[str], prefix: list[str] = ()) -> subprocess.Popen:
-    """Stderr to a file (``p.log``): a pipe nobody reads would block a chatty process."""
-    log = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 (closed with the process)
-    p = subprocess.Popen([*prefix, *cmd], stdout=subprocess.DEVNULL, stderr=log, text=True)
-    p.log = log
-    return p
+    return helpers.spawn([*prefix, *cmd], stdout=subprocess.DEVNULL)
 
 
 def router_cmd(*listen: str) -> list[str]:
@@ -105,13 +102,7 @@ class Watcher:
                 self.statuses[st.service] = st
 
     def wait_for(self, predicate, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                if predicate(self):
-                    return True
-            time.sleep(0.05)
-        return False
+        return poll(lambda: predicate(self), timeout, lock=self.lock)
 
     def windows(self) -> int:
         with self.lock:
@@ -143,8 +134,7 @@ def stop_all(procs: dict[str, subprocess.Popen]) -> dict[str, int]:
 def errors(procs: dict[str, subprocess.Popen]) -> str:
     out = []
     for n, p in procs.items():
-        p.log.seek(0)
-        out.append(f"--- {n}\n{p.log.read()[-3000:]}")
+        out.append(f"--- {n}\n{helpers.log_of(p)[-3000:]}")
     return "\n".join(out)
 
 

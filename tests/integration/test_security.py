@@ -26,6 +26,7 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.security import init_secure_dir
 from afm_core.transport import Session, TransportConfig, TransportError, free_endpoint
+from tests.helpers import poll
 
 INSTRUMENT = "sim0"
 
@@ -52,12 +53,7 @@ class Inbox:
             return list(self.got[name])
 
     def wait(self, predicate, timeout: float = 20.0) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if predicate(self):
-                return True
-            time.sleep(0.05)
-        return False
+        return poll(lambda: predicate(self), timeout)
 
 
 @pytest.fixture

@@ -5,9 +5,7 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import tempfile
 import threading
-import time
 from collections import Counter
 
 import numpy as np
@@ -17,6 +15,7 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.bench import stream_commands
 from afm_core.transport import QueryError, Session, TransportConfig, free_endpoint
+from tests.helpers import log_of, poll, spawn
 
 SWEEP = ["--start-hz", "165000", "--stop-hz", "167000", "--step-hz", "500", "--dwell", "0.004"]
 
@@ -56,13 +55,7 @@ class Listener:
                 self.stopped.set()
 
     def wait_for(self, predicate, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                if predicate(self):
-                    return True
-            time.sleep(0.02)
-        return False
+        return poll(lambda: predicate(self), timeout, 0.02, self.lock)
 
     def control(self, **request) -> m.ControlReply:
         replies = self.session.query(keys.key("sim0", keys.CONTROL), json.dumps(request).encode())
@@ -73,18 +66,7 @@ class Listener:
 
 
 def start(cmd: list[str]) -> subprocess.Popen:
-    """Stdout a pipe (the tests read it); stderr a file, ``log_of(p)``: a pipe nobody
-    reads fills at 64 KiB and blocks the service mid-write, which looks like a hang on
-    stop (seen once: fpga_sim did not exit in 20 s of SIGTERM)."""
-    log = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 (closed with the process)
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True)
-    p.log = log
-    return p
-
-
-def log_of(p: subprocess.Popen) -> str:
-    p.log.seek(0)
-    return p.log.read()
+    return spawn(cmd)
 
 
 def stop(proc: subprocess.Popen) -> int:
