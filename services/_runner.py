@@ -64,6 +64,23 @@ def add_transport_args(p: argparse.ArgumentParser, hub: bool = False) -> None:
         f"(default: {DEFAULT_ENDPOINT if hub else EPHEMERAL_ENDPOINT} in peer mode)",
     )
     g.add_argument(
+        "--shm-mib",
+        type=int,
+        default=TransportConfig().shm_pool_mib,
+        metavar="MIB",
+        help="Zenoh shared-memory pool for payloads to processes on this host, MiB; 0: "
+        "off, everything over the link (default: %(default)s)",
+    )
+    add_common_args(g)
+
+
+def add_common_args(
+    g: argparse._ArgumentGroup,
+    instrument_help: str = "instrument name: keys are afm/<instrument>/... (default: %(default)s)",
+) -> None:
+    """The flags every service has, ``afm router`` included: a Zenoh config file,
+    multicast scouting, the instrument, the log level."""
+    g.add_argument(
         "-c",
         "--config",
         dest="zenoh_config",
@@ -83,20 +100,7 @@ def add_transport_args(p: argparse.ArgumentParser, hub: bool = False) -> None:
         action="store_true",
         help="multicast scouting on (LANs that allow it)",
     )
-    g.add_argument(
-        "--shm-mib",
-        type=int,
-        default=TransportConfig().shm_pool_mib,
-        metavar="MIB",
-        help="Zenoh shared-memory pool for payloads to processes on this host, MiB; 0: "
-        "off, everything over the link (default: %(default)s)",
-    )
-    g.add_argument(
-        "-i",
-        "--instrument",
-        default=keys.DEFAULT_INSTRUMENT,
-        help="instrument name: keys are afm/<instrument>/... (default: %(default)s)",
-    )
+    g.add_argument("-i", "--instrument", default=keys.DEFAULT_INSTRUMENT, help=instrument_help)
     g.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 

@@ -20,7 +20,7 @@ from collections import Counter
 
 from afm_core import keys
 from afm_core.transport import DEFAULT_ENDPOINT, Session, TransportConfig, TransportError
-from services._runner import StatusBeat, Stopper, setup_logging
+from services._runner import StatusBeat, Stopper, add_common_args, setup_logging
 
 log = logging.getLogger("afm.router")
 SERVICE = "router"
@@ -104,27 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help="another router to connect to, repeatable (default: none)",
     )
-    g.add_argument(
-        "-c",
-        "--config",
-        dest="zenoh_config",
-        metavar="FILE.json5",
-        help="Zenoh configuration file, applied before these flags",
-    )
-    g.add_argument(
-        "--multicast-scouting",
-        dest="multicast",
-        action="store_true",
-        default=False,
-        help="multicast scouting on (LANs that allow it; default off)",
-    )
-    g.add_argument(
-        "-i",
-        "--instrument",
-        default=keys.DEFAULT_INSTRUMENT,
-        help="instrument whose status key the router beats on (default: %(default)s)",
-    )
-    g.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_common_args(g, "instrument whose status key the router beats on (default: %(default)s)")
     return p
 
 
