@@ -55,6 +55,14 @@ ALL_MESSAGES = [
     "declare_liveliness_subscriber",
 ]
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")
+#: the files' names (the table above), spelled once
+CA, CA_KEY, ROUTER_CERT, ROUTER_KEY, USERS = (
+    "ca.pem",
+    "ca-key.pem",
+    "router.pem",
+    "router-key.pem",
+    "users.txt",
+)
 CERT_DAYS = 825  # the longest server-certificate lifetime common TLS clients accept
 
 
@@ -66,7 +74,7 @@ class SecureDir:
 
     @property
     def ca(self) -> Path:
-        return self.path / "ca.pem"
+        return self.path / CA
 
     @property
     def router_config(self) -> Path:
@@ -235,10 +243,10 @@ def _certificates(d: Path, hosts: tuple[str, ...]) -> None:
         .sign(ca_key, hashes.SHA256())
     )
     pem = serialization.Encoding.PEM
-    _write(d / "ca.pem", ca.public_bytes(pem))
-    _write(d / "ca-key.pem", pem_key(ca_key), secret=True)
-    _write(d / "router.pem", cert.public_bytes(pem))
-    _write(d / "router-key.pem", pem_key(key), secret=True)
+    _write(d / CA, ca.public_bytes(pem))
+    _write(d / CA_KEY, pem_key(ca_key), secret=True)
+    _write(d / ROUTER_CERT, cert.public_bytes(pem))
+    _write(d / ROUTER_KEY, pem_key(key), secret=True)
 
 
 def init_secure_dir(
@@ -264,19 +272,19 @@ def init_secure_dir(
     seen = Path(seen_at) if seen_at else d
     _certificates(d, tuple(hosts))
     passwords = {role: secrets.token_urlsafe(24) for role in ROLES}
-    _write(d / "users.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()), secret=True)
-    tls = {"root_ca_certificate": str(seen / "ca.pem")}
+    _write(d / USERS, "".join(f"{u}:{p}\n" for u, p in passwords.items()), secret=True)
+    tls = {"root_ca_certificate": str(seen / CA)}
     router = {
         "mode": "router",
         "transport": {
             "link": {
                 "tls": {
                     **tls,
-                    "listen_certificate": str(seen / "router.pem"),
-                    "listen_private_key": str(seen / "router-key.pem"),
+                    "listen_certificate": str(seen / ROUTER_CERT),
+                    "listen_private_key": str(seen / ROUTER_KEY),
                 }
             },
-            "auth": {"usrpwd": {"dictionary_file": str(seen / "users.txt")}},
+            "auth": {"usrpwd": {"dictionary_file": str(seen / USERS)}},
         },
         "access_control": access_rules(),
     }
