@@ -59,8 +59,9 @@ class Message(BaseModel):
     schema_version: Annotated[int, _f("Version of that type's schema", ge=1)]
     instrument: Annotated[str, _f("Instrument name: the <instrument> of afm/<instrument>/...")]
     run_id: Annotated[str, _f("Run this message belongs to ('' outside a run)")]
-    seq: Annotated[int, _f("Sequence number on this key, from 0 within a run", ge=0)]
-    t_ns: Annotated[int, _f("Publish time, ns since the Unix epoch", ge=0)]
+    # int64: the arrays, clocks and MCAP times they go into hold no more
+    seq: Annotated[int, _f("Sequence number on this key, from 0 within a run", ge=0, lt=1 << 63)]
+    t_ns: Annotated[int, _f("Publish time, ns since the Unix epoch", ge=0, lt=1 << 63)]
 
     @classmethod
     def make(cls, **values: Any):
@@ -463,14 +464,11 @@ def encode(msg: Message, arrays: dict[str, np.ndarray] | None = None) -> bytes |
 
 def _parse(cls: type[Message], raw: bytes | str) -> Message:
     try:
-        msg = cls.model_validate_json(raw)
+        return cls.model_validate_json(raw)
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
         raise MessageError("bad_header", f"{where}: {first['msg']}") from None
-    if max(msg.seq, msg.t_ns) >= 1 << 63:  # beyond int64: no int64 array, clock or MCAP time
-        raise MessageError("bad_header", f"seq {msg.seq} or t_ns {msg.t_ns} is beyond int64")
-    return msg
 
 
 def _schema_of(raw: bytes) -> tuple[type[Message], dict]:

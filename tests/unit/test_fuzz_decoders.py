@@ -612,7 +612,7 @@ def wild_chunks(draw):
     msg = m.RawChunk.make(
         instrument="sim0",
         run_id=draw(st.sampled_from(["r1", "r2"])),
-        seq=draw(st.integers(0, 5) | st.integers(0, 2**80)),
+        seq=draw(st.integers(0, 5) | st.integers(0, 2**63 - 1)),
         t_ns=draw(st.integers(0, 2**63 - 1)),
         first_sample=draw(st.integers(0, 5000) | st.integers(0, 2**80)),
         n_samples=n,
