@@ -9,9 +9,16 @@ windows, forecasts) are *binary frames*:
     offset 8   H bytes   header: the message model as UTF-8 JSON, with an ``arrays``
                          list of {name, dtype, shape, offset, nbytes}
     ...        zero padding to a multiple of 8
-    data       the arrays, little-endian, C order, each at ``data + offset`` (8-aligned)
+    data       the arrays, little-endian, C order, each at ``data + offset`` (8-aligned),
+               each padded with zeros to a multiple of 8
+    end - 8    uint64 LE checksum: XXH3-64 (seed 0) of every byte before it
 
-decoded with ``numpy.frombuffer`` (no copies, no per-sample objects). Every model
+decoded with ``numpy.frombuffer`` (no copies, no per-sample objects). The checksum makes
+a frame intact or refused: a consumer that reads bytes other than those published (a
+shared-memory buffer reused under it, a torn copy) finds a mismatch and counts the frame
+``corrupt``; it never reads a good-looking header over another chunk's samples. XXH3
+runs at ~23 GB/s here (22 us a 512 KiB chunk; zlib's CRC-32 took 180 us) and has
+implementations for every language a reader of our recordings uses. Every model
 carries ``schema_name`` and ``schema_version``, ``instrument``, ``run_id``, a per-key
 sequence number ``seq`` and ``t_ns`` (publish time, integer ns since the Unix epoch).
 Bad input raises :class:`MessageError` with a short ``reason`` that services count.
@@ -27,10 +34,12 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
+import xxhash
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 MAGIC = b"AFMB"
 _HEAD = struct.Struct("<4sI")
+_SUM = struct.Struct("<Q")
 MAX_HEADER = 64 * 1024
 
 
@@ -441,25 +450,63 @@ def encode(msg: Message, arrays: dict[str, np.ndarray] | None = None) -> bytes |
     arrays = arrays or {}
     if set(arrays) != set(msg.ARRAYS):
         raise ValueError(f"{msg.SCHEMA} needs arrays {sorted(msg.ARRAYS)}, got {sorted(arrays)}")
-    specs, blobs, offset = [], [], 0
+    blobs = {n: np.ascontiguousarray(arrays[n], dtype=np.dtype(d)) for n, d in msg.ARRAYS.items()}
+    out, views = frame(msg, {n: a.shape for n, a in blobs.items()})
+    for name, a in blobs.items():
+        views[name][...] = a
+    return seal(out)
+
+
+def frame(
+    msg: BinaryMessage, shapes: dict[str, tuple[int, ...]]
+) -> tuple[bytearray, dict[str, np.ndarray]]:
+    """An unsealed binary frame of ``msg`` with arrays of ``shapes``, and a writable view
+    of each array inside it: fill the views (a producer can write its samples straight
+    into the frame, with no copy), then :func:`seal` it."""
+    specs, offset = [], 0
     for name, dtype in msg.ARRAYS.items():
-        a = np.ascontiguousarray(arrays[name], dtype=np.dtype(dtype))
+        shape = tuple(int(n) for n in shapes[name])
+        nbytes = math.prod(shape) * np.dtype(dtype).itemsize
         specs.append(
-            ArraySpec(name=name, dtype=dtype, shape=list(a.shape), offset=offset, nbytes=a.nbytes)
+            ArraySpec(name=name, dtype=dtype, shape=list(shape), offset=offset, nbytes=nbytes)
         )
-        blobs.append(a)
-        offset += -(-a.nbytes // 8) * 8
+        offset += -(-nbytes // 8) * 8
     header = msg.model_copy(update={"arrays": specs}).model_dump_json().encode()
     data_start = -(-(_HEAD.size + len(header)) // 8) * 8
-    out = bytearray(data_start + offset)
+    out = bytearray(data_start + offset + _SUM.size)
     _HEAD.pack_into(out, 0, MAGIC, len(header))
     out[_HEAD.size : _HEAD.size + len(header)] = header
-    for spec, a in zip(specs, blobs, strict=True):
-        start = data_start + spec.offset
-        np.frombuffer(out, dtype=np.uint8, count=spec.nbytes, offset=start)[:] = a.view(
-            np.uint8
-        ).reshape(-1)
+    views = {
+        s.name: np.frombuffer(
+            out, dtype=s.dtype, count=math.prod(s.shape), offset=data_start + s.offset
+        ).reshape(s.shape)
+        for s in specs
+    }
+    return out, views
+
+
+def checksum(body: bytes | bytearray | memoryview) -> int:
+    """XXH3-64 of a frame's bytes before its trailer."""
+    return xxhash.xxh3_64_intdigest(body)
+
+
+def seal(out: bytearray) -> bytearray:
+    """Write the checksum trailer of a frame from :func:`frame` (its last 8 bytes)."""
+    body = memoryview(out)[: -_SUM.size]
+    _SUM.pack_into(out, len(out) - _SUM.size, checksum(body))
+    body.release()
     return out
+
+
+def intact(payload: bytes | bytearray | memoryview) -> bool:
+    """Whether a binary frame's trailer matches its bytes (False if too short to have one)."""
+    if len(payload) < _HEAD.size + _SUM.size:
+        return False
+    view = memoryview(payload)
+    try:
+        return _SUM.unpack_from(view, len(view) - _SUM.size)[0] == checksum(view[: -_SUM.size])
+    finally:
+        view.release()
 
 
 def _parse(cls: type[Message], raw: bytes | str) -> Message:
@@ -499,7 +546,21 @@ def decode(payload: bytes | bytearray, expect: type[Message] | None = None) -> D
             raise MessageError("bad_magic", f"{cls.SCHEMA} must be a binary frame")
         msg = _parse(cls, payload)
         return _checked(Decoded(msg), expect)
-    if len(payload) < _HEAD.size:
+    try:
+        d = _decode_frame(payload)
+    except MessageError as exc:
+        # a frame whose bytes are not those sent is corrupt, whatever broke first (one
+        # cut short says so by its lengths)
+        if exc.reason not in ("corrupt", "truncated") and not intact(payload):
+            raise MessageError("corrupt", f"checksum mismatch ({exc})") from None
+        raise
+    if not intact(payload):
+        raise MessageError("corrupt", f"checksum mismatch in a {d.msg.SCHEMA} frame")
+    return _checked(d, expect)
+
+
+def _decode_frame(payload: bytes | bytearray) -> Decoded:
+    if len(payload) < _HEAD.size + _SUM.size:
         raise MessageError("truncated", f"{len(payload)} bytes")
     _, hlen = _HEAD.unpack_from(payload, 0)
     if hlen > MAX_HEADER or _HEAD.size + hlen > len(payload):
@@ -527,7 +588,7 @@ def decode(payload: bytes | bytearray, expect: type[Message] | None = None) -> D
         if s.nbytes != math.prod(s.shape) * itemsize:  # Python ints: no int64 overflow
             raise MessageError("bad_arrays", f"{name}: {s.nbytes} bytes for shape {s.shape}")
         start = data_start + s.offset
-        if start + s.nbytes > len(payload):
+        if start + s.nbytes > len(payload) - _SUM.size:
             raise MessageError("truncated", f"{name} runs past the end of the frame")
         try:
             arrays[name] = np.frombuffer(
@@ -535,7 +596,7 @@ def decode(payload: bytes | bytearray, expect: type[Message] | None = None) -> D
             ).reshape(s.shape)
         except (ValueError, OverflowError) as exc:  # a shape numpy cannot hold, e.g. (0, 2, 2**62)
             raise MessageError("bad_arrays", f"{name} of shape {s.shape}: {exc}") from None
-    return _checked(Decoded(msg, arrays), expect)
+    return Decoded(msg, arrays)
 
 
 def _checked(d: Decoded, expect: type[Message] | None) -> Decoded:

@@ -84,7 +84,9 @@ offset 4   uint32 LE H, the length of the header
 offset 8   H bytes   header: the message model as UTF-8 JSON (JSON Schema below), with an
                      "arrays" list of {name, dtype, shape, offset, nbytes}
 ...        zero padding to a multiple of 8
-data       the arrays, little-endian, C order, each at data + offset (8-aligned)
+data       the arrays, little-endian, C order, each at data + offset (8-aligned),
+           each padded with zeros to a multiple of 8
+end - 8    uint64 LE checksum: XXH3-64 (seed 0) of every byte before it
 
 Decode: numpy.frombuffer(payload, dtype, count=nbytes // itemsize, offset=data + offset).
 """

@@ -33,6 +33,7 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from afm_core import keys
+from afm_core import messages as m
 from afm_core.transport import Session, TransportConfig
 from replay import mcap_io
 from services._runner import (
@@ -152,6 +153,11 @@ class Recorder:
         self._last_seq: dict[str, tuple[str, int]] = {}  # key -> (run id, seq)
 
     def handle(self, key: str, payload: bytes, t_ns: int) -> None:
+        if payload[:4] == m.MAGIC and not m.intact(payload):
+            # bytes other than those published (checksum mismatch): not a message; its
+            # sequence number (if any) shows up as a hole in what follows
+            self.counters["corrupt"] += 1
+            return
         info = mcap_io.peek(payload)
         if info is not None:
             self._track(key, info)
@@ -216,7 +222,7 @@ class Recorder:
             self._write_failed(exc, 0)
 
     def counts(self) -> dict[str, int]:
-        c = Counter(dict.fromkeys(("dropped_buffer_full", "raw_skipped", "unparsed"), 0))
+        c = Counter(dict.fromkeys(("dropped_buffer_full", "raw_skipped", "unparsed", "corrupt"), 0))
         c.update(self.intake.counters)
         c.update(self.counters)
         queued, queued_bytes = self.intake.queued

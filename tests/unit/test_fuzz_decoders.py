@@ -46,6 +46,7 @@ CODEC_REASONS = {
     "bad_arrays",
     "wrong_length",
     "unexpected_type",
+    "corrupt",
 }
 
 
@@ -242,14 +243,15 @@ def _split(payload: bytes) -> tuple[dict, bytes]:
     """(header, data block) of a binary frame."""
     (hlen,) = struct.unpack_from("<I", payload, 4)
     data_start = -(-(8 + hlen) // 8) * 8
-    return json.loads(payload[8 : 8 + hlen]), payload[data_start:]
+    return json.loads(payload[8 : 8 + hlen]), payload[data_start:-8]
 
 
 def _frame(header: dict, data: bytes) -> bytes:
     """A binary frame of this header and data block (the codec's layout)."""
     raw = json.dumps(header).encode()
     pad = -(-(8 + len(raw)) // 8) * 8 - 8 - len(raw)
-    return m.MAGIC + struct.pack("<I", len(raw)) + raw + b"\0" * pad + data
+    body = m.MAGIC + struct.pack("<I", len(raw)) + raw + b"\0" * pad + data
+    return bytes(m.seal(bytearray(body) + bytearray(8)))  # sealed: the reason is structural
 
 
 def _reencode(payload: bytes, header: dict) -> bytes:
@@ -1140,11 +1142,15 @@ def test_recorder_records_every_payload_byte_identical(items) -> None:
         rec.drain_and_close()
         c = rec.counts()
         records = [r for path in rec.recording.paths for r in mcap_io.read_messages(path)]
-    peeks = [mcap_io.peek(p) for _, p in items]
-    assert c["written"] == len(items) and c["raw_skipped"] == 0 and c["pending"] == 0
+    # a binary frame whose checksum fails is not a message: counted, never written
+    corrupt = [p[:4] == m.MAGIC and not m.intact(p) for _, p in items]
+    kept = [(i, t, p) for i, (t, p) in enumerate(items) if not corrupt[i]]
+    peeks = [mcap_io.peek(p) for _, _, p in kept]
+    assert c["corrupt"] == sum(corrupt)
+    assert c["written"] == len(kept) and c["raw_skipped"] == 0 and c["pending"] == 0
     assert c["unparsed"] == sum(p is None for p in peeks)
     assert [(r.topic, r.data, r.log_time) for r in records] == [
-        (t, p, 1_000 + i) for i, (t, p) in enumerate(items)
+        (t, p, 1_000 + i) for i, t, p in kept
     ]
     for r, info in zip(records, peeks, strict=True):
         assert r.schema == (info.schema if info else "")

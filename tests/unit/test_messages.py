@@ -94,13 +94,19 @@ def _corrupt_header(payload: bytes | bytearray, edit) -> bytes:
     new = json.dumps(header).encode()
     data_start = -(-(8 + hlen) // 8) * 8
     new_start = -(-(8 + len(new)) // 8) * 8
-    return (
+    return sealed(
         m.MAGIC
         + struct.pack("<I", len(new))
         + new
         + b"\0" * (new_start - 8 - len(new))
-        + bytes(payload[data_start:])
+        + bytes(payload[data_start:-8])
     )
+
+
+def sealed(body: bytes) -> bytes:
+    """``body`` with its checksum trailer: a frame as a (careless or hostile) sender
+    would seal it, so the reason found is the structural one, not ``corrupt``."""
+    return bytes(m.seal(bytearray(body) + bytearray(8)))
 
 
 def _good() -> bytes:
@@ -109,14 +115,45 @@ def _good() -> bytes:
 
 MALFORMED = {
     "bad_magic": lambda: b"XXXX" + _good()[4:],
-    "truncated": lambda: _good()[:-10],
-    "bad_json": lambda: m.MAGIC + struct.pack("<I", 5) + b"{nope" + b"\0" * 3,
+    "truncated": lambda: sealed(_good()[:-18]),
+    "bad_json": lambda: sealed(m.MAGIC + struct.pack("<I", 5) + b"{nope" + b"\0" * 3),
+    # bytes changed after sealing: one sample, a header digit, the trailer itself
+    "corrupt": lambda: _flip(_good(), -100),
     "unknown_schema": lambda: _corrupt_header(_good(), lambda h: h.update(schema_name="afm.X")),
     "unknown_version": lambda: _corrupt_header(_good(), lambda h: h.update(schema_version=9)),
     "wrong_length": lambda: _corrupt_header(_good(), lambda h: h.update(n_samples=999)),
     "bad_header": lambda: _corrupt_header(_good(), lambda h: h.update(sample_rate_hz="NaN")),
     "bad_arrays": lambda: _corrupt_header(_good(), lambda h: h["arrays"][0].update(dtype="<f4")),
 }
+
+
+def _flip(payload: bytes, at: int) -> bytes:
+    b = bytearray(payload)
+    b[at] ^= 0x10
+    return bytes(b)
+
+
+@pytest.mark.parametrize("at", [8 + 20, -100, -1])
+def test_a_changed_byte_anywhere_is_corrupt(at: int) -> None:
+    """Header, samples or trailer: a frame is intact or refused, never read changed."""
+    good = _good()
+    assert m.intact(good)
+    bad = _flip(good, at)
+    assert not m.intact(bad)
+    with pytest.raises(m.MessageError) as err:
+        m.decode(bad)
+    assert err.value.reason == "corrupt"
+
+
+def test_frame_views_write_into_the_frame() -> None:
+    """A producer fills the arrays in place; sealing then makes the frame decode."""
+    msg, arrays = raw_chunk()
+    buf, views = m.frame(msg, {k: v.shape for k, v in arrays.items()})
+    views["samples"][...] = arrays["samples"]
+    assert not m.intact(buf)
+    d = m.decode(m.seal(buf))
+    np.testing.assert_array_equal(d.arrays["samples"], arrays["samples"])
+    assert bytes(buf) == bytes(m.encode(msg, arrays))
 
 
 @pytest.mark.parametrize("reason", sorted(MALFORMED))
