@@ -137,7 +137,6 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
     max), (3) featurizer node alone, each as a ratio to 250 MS/s real time."""
 
     from afm_core import keys
-    from afm_core import messages as m
     from afm_core.features.node import FeaturizerNode
     from afm_core.sim.fpga import AdcConfig, FpgaEmulator, build_table
 
@@ -147,27 +146,25 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
     table = build_table(preset("dataset1"), plan, adc.orbit_points)
     out: dict = {"benchmark": "stream", "chunk_samples": chunk, "machine": machine()}
 
-    # (1) the emulator alone (and with the frame encoding a publisher does)
-    emu = FpgaEmulator(table, adc, plan.model_copy(update={"repeats": 0}), "bench", "b")
-    emu.step(0)
+    # (1) the emulator alone: generate each chunk into its sealed frame (what it publishes)
+    emu = FpgaEmulator(table, adc, plan.model_copy(update={"repeats": 0}), "bench", "b", 0)
+    emu.frames(0)
     n = max(8, int(node_seconds * fs / chunk))
     payloads = []
     t = time.perf_counter()
     for _ in range(n):
-        emu.step(0)
-    gen_s = time.perf_counter() - t
-    t = time.perf_counter()
-    for _ in range(n):
-        for name, msg, arrays in emu.step(0):
+        for name, _msg, payload in emu.frames(0):
             if name == keys.RAW:
-                payloads.append(m.encode(msg, arrays))
-    enc_s = time.perf_counter() - t
+                payloads.append(payload)
+    gen_s = time.perf_counter() - t
     samples = n * chunk
     out["emulator"] = {
         "msps": round(samples / gen_s / 1e6, 1),
+        # the frame is the encoding now: generation writes the samples into it
         "ratio_to_realtime": round(samples / gen_s / fs, 2),
-        "with_encoding_ratio": round(samples / enc_s / fs, 2),
-        "target_ratio": 2.0,
+        "with_encoding_ratio": round(samples / gen_s / fs, 2),
+        "ms_per_chunk": round(1e3 * gen_s / n, 3),
+        "target_ratio": 3.0,
     }
 
     # (3) the featurizer node alone
@@ -182,15 +179,29 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
         "msps": round(samples / node_s / 1e6, 1),
         "ratio_to_realtime": round(samples / node_s / fs, 2),
         "periods_per_s": round(node.counters["periods_out"] / node_s),
-        "target_ratio": 2.0,
+        "target_ratio": 3.0,
     }
 
     # (2) two processes over Zenoh: as fast as the featurizer takes it (the target), and
     # paced in real time (what an instrument does)
     out["over_zenoh"] = _two_processes(plan, chunk, "max")
-    out["over_zenoh"]["target_ratio"] = 1.0
+    out["over_zenoh"]["target_ratio"] = 1.5
+    # generate + encode + put (into shared memory), per chunk, on fpga_sim's one thread,
+    # from its own counters in that run
+    z = out["over_zenoh"]
+    per_chunk = z["fpga_sim_generate_ms_per_chunk"] + z["fpga_sim_publish_ms_per_chunk"]
+    out["emulator"]["with_publish_ms_per_chunk"] = round(per_chunk, 3)
+    out["emulator"]["with_publish_ratio"] = (
+        round(z["realtime_budget_ms_per_chunk"] / per_chunk, 2) if per_chunk else None
+    )
     out["over_zenoh_realtime_pace"] = _two_processes(plan, chunk, "realtime")
     return out
+
+
+def plan_period_samples(plan, fs: float) -> float:
+    """Mean samples a period over a plan's frequencies (both directions dwell alike)."""
+    f = np.arange(plan.start_hz, plan.stop_hz + plan.step_hz / 2, plan.step_hz)
+    return float(np.mean(fs / f))
 
 
 def _two_processes(plan, chunk: int, pace: str) -> dict:
@@ -228,6 +239,7 @@ def _two_processes(plan, chunk: int, pace: str) -> dict:
         "stop": None,
         "stop_t": 0.0,
         "first": None,
+        "periods_since_first": 0,
     }
 
     def on(key: str, payload: bytes) -> None:
@@ -240,6 +252,8 @@ def _two_processes(plan, chunk: int, pace: str) -> dict:
                 seen["last_seq"] = d.msg.source_seq
                 if seen["first"] is None:
                     seen["first"] = (seen["last"], d.msg.source_seq)
+                else:
+                    seen["periods_since_first"] += d.msg.n_periods
             elif name.startswith("status/"):
                 seen["status"][d.msg.service] = d.msg
             elif name == keys.RUN_STOP:
@@ -284,14 +298,29 @@ def _two_processes(plan, chunk: int, pace: str) -> dict:
         "seconds": round(elapsed, 3),
         "msps": round(samples / elapsed / 1e6, 1),
         "ratio_to_realtime": round(samples / elapsed / fs, 2),
-        # the same from the first periods message to the last: without the start-up
-        # (loading the compiled kernels, the first chunk)
+        # samples the featurizer analysed, from its first periods message to its last
+        # (without the start-up: loading the compiled kernels, the first chunk); raw
+        # never blocks, so a featurizer slower than the source loses chunks (counted
+        # in gaps) rather than slowing it
         "sustained_ratio": round(
+            seen["periods_since_first"]
+            * plan_period_samples(plan, fs)
+            / (seen["last"] - seen["first"][0])
+            / fs,
+            2,
+        )
+        if seen["first"] and seen["last"] > seen["first"][0]
+        else 0.0,
+        # the rate the source handed chunks over at, over the same span
+        "source_ratio": round(
             (seen["last_seq"] - seen["first"][1]) * chunk / (seen["last"] - seen["first"][0]) / fs,
             2,
         )
-        if seen["first"]
+        if seen["first"] and seen["last"] > seen["first"][0]
         else 0.0,
+        "raw_overruns": fpga.get("overruns", 0),
+        "raw_corrupt": feat.get("rejected_corrupt", 0),
+        "raw_lost_on_the_way": max((stop.chunks if stop else 0) - feat.get("chunks_in", 0), 0),
         # how long after the run's last chunk was published its last periods arrived
         "drain_after_stop_s": round(seen["last"] - seen["stop_t"], 3),
         "chunks_published": stop.chunks if stop else 0,

@@ -130,6 +130,15 @@ class RawChunk(BinaryMessage):
     ]
     drive_amplitude_nm: Annotated[float, _f("Dither (base) amplitude, nm", ge=0)]
     sweep_step: Annotated[int, _f("Index of the sweep step this chunk belongs to (-1: none)")]
+    overrun_samples: Annotated[
+        int,
+        _f(
+            "Samples the ADC took since the previous chunk of this run that the source "
+            "dropped (a FIFO overrun: it could not hand them over in time); first_sample "
+            "is that much past the previous chunk's end, while seq still steps by one",
+            ge=0,
+        ),
+    ] = 0
 
     def shapes(self) -> dict[str, tuple[int, ...]]:
         return {"samples": (self.n_samples,)}
@@ -169,7 +178,10 @@ class RunStop(Message):
     status: Annotated[Literal["completed", "stopped", "error"], _f("How the run ended")]
     reason: Annotated[str, _f("Why, in words")] = ""
     chunks: Annotated[int, _f("Raw chunks published in the run", ge=0)]
-    samples: Annotated[int, _f("Samples published in the run", ge=0)]
+    samples: Annotated[int, _f("Samples the run spanned (first_sample after its last chunk)", ge=0)]
+    overrun_samples: Annotated[
+        int, _f("Of those, samples the source dropped (FIFO overruns)", ge=0)
+    ] = 0
 
 
 class Truth(Message):
@@ -230,6 +242,10 @@ class ControlReply(BaseModel):
     run_id: Annotated[str, _f("Current or last run")]
     sweep: Annotated[SweepPlan, _f("The sweep in force")]
     error: Annotated[str | None, _f("Why the command was refused")] = None
+    run_start: Annotated[
+        RunStart | None,
+        _f("The running run's RunStart, as published (a late joiner learns the run here)"),
+    ] = None
 
 
 # --- the featurizer -------------------------------------------------------------------

@@ -32,6 +32,8 @@ log = logging.getLogger(__name__)
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 EPHEMERAL_ENDPOINT = "tcp/127.0.0.1:0"
+#: the longest a non-blocking (DROP) put waits for a congested link, microseconds
+DROP_WAIT_US = 100
 
 
 def free_endpoint() -> str:
@@ -74,6 +76,11 @@ def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    # a DROP put waits at most this long for room in a link's queue (Zenoh's defaults,
+    # 1 ms and 50 ms for a fragmented message, would let a slow link stall the clock)
+    drop = "transport/link/tx/queue/congestion_control/drop"
+    conf.insert_json5(f"{drop}/wait_before_drop", json.dumps(DROP_WAIT_US))
+    conf.insert_json5(f"{drop}/max_wait_before_drop_fragments", json.dumps(DROP_WAIT_US))
     if cfg.shm_pool_mib == 0:
         conf.insert_json5("transport/shared_memory/enabled", "false")
     elif cfg.shm_pool_mib is not None:
@@ -157,9 +164,17 @@ class Session:
         """The sessions this one has a transport with: zid -> "client", "peer" or "router"."""
         return {str(t.zid): str(t.whatami).lower() for t in self._z.info.transports()}
 
-    def publisher(self, key: str, reliable: bool = True) -> Publisher:
-        """RELIABLE + BLOCK by default; ``reliable=False`` is best effort with DROP."""
-        if reliable:
+    def publisher(self, key: str, reliable: bool = True, block: bool = True) -> Publisher:
+        """RELIABLE + BLOCK by default; ``block=False``: RELIABLE + DROP, a put that never
+        waits for a slow link beyond ``DROP_WAIT_US`` (what it cannot queue is dropped for
+        that link only); ``reliable=False`` is best effort with DROP."""
+        if reliable and not block:
+            pub = self._z.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.DROP,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+        elif reliable:
             pub = self._z.declare_publisher(
                 key,
                 congestion_control=zenoh.CongestionControl.BLOCK,

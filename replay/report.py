@@ -178,8 +178,10 @@ def state_of_periods(period_index: np.ndarray, wf: WindowFlags | None) -> np.nda
 
 def directions(freq: np.ndarray) -> np.ndarray:
     """+1 (forward) or -1 (backward) of each period from the drive frequency's trend
-    (the sign of its last change; a sweep starts forward)."""
-    step = np.sign(np.diff(freq, prepend=freq[:1]))
+    (the sign of its last change; a sweep starts forward). Changes within 1e-9 of the
+    frequency are the rounding of period bounds, not a step."""
+    change = np.diff(freq, prepend=freq[:1])
+    step = np.sign(np.where(np.abs(change) > 1e-9 * np.abs(freq), change, 0.0))
     step[0] = step[0] or 1
     idx = np.where(step != 0, np.arange(step.size), 0)
     np.maximum.accumulate(idx, out=idx)

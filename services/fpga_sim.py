@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import queue
+import secrets
 import sys
 import time
 import uuid
@@ -50,6 +52,25 @@ class FpgaSimSettings(BaseModel):
     drop_chunks: Annotated[
         list[int], Field(description="Fault injection: raw chunk seqs not to publish")
     ] = []
+    fifo_chunks: Annotated[
+        int,
+        Field(
+            description="Chunks the emulated DMA FIFO holds: a loop further behind its "
+            "sample clock than this drops the chunks it missed (an overrun, counted)",
+            ge=1,
+        ),
+    ] = 8
+    wait_for: Annotated[
+        list[str],
+        Field(
+            description="Before the first run: the services whose status beat must be heard "
+            "(each declares its subscriptions before its first beat), and a raw subscriber "
+            "matched, so no consumer misses the run's start"
+        ),
+    ] = []
+    wait_s: Annotated[
+        float, Field(description="The longest that wait lasts; then the run starts anyway", ge=0)
+    ] = 60.0
 
 
 class Pacer:
@@ -66,6 +87,10 @@ class Pacer:
 
     def restart(self) -> None:
         self._t0 = self._clock()
+
+    def elapsed(self) -> float | None:
+        """Seconds of the sample clock since the run started (None: ``max`` has none)."""
+        return None if self.mode == "max" else self._clock() - self._t0
 
     def wait_until(self, seconds_since_start: float) -> None:
         if self.mode == "max":
@@ -105,8 +130,17 @@ class FpgaSim:
         self.counters: Counter[str] = Counter()
         self.pubs = {
             name: session.publisher(keys.key(inst, name))
-            for name in (keys.RAW, keys.TRUTH, keys.RUN_START, keys.RUN_STOP)
+            for name in (keys.TRUTH, keys.RUN_START, keys.RUN_STOP)
         }
+        # On the sample clock raw never blocks: a chunk a link cannot take in time is
+        # dropped for that link (its consumer sees the seq gap), and no subscriber can
+        # slow the clock. Paced "max" (a test bench, no clock) it goes as fast as the
+        # slowest subscriber takes it, and loses nothing.
+        self.pubs[keys.RAW] = session.publisher(
+            keys.key(inst, keys.RAW), block=settings.pace == "max"
+        )
+        self.run_start: m.RunStart | None = None
+        self._runs = 0
         self.emu: FpgaEmulator | None = None
         self.run_id = ""
         self.state = "idle"
@@ -138,7 +172,12 @@ class FpgaSim:
 
     def _reply(self, ok: bool, error: str | None = None) -> m.ControlReply:
         return m.ControlReply(
-            ok=ok, state=self.state, run_id=self.run_id, sweep=self.settings.sweep, error=error
+            ok=ok,
+            state=self.state,
+            run_id=self.run_id,
+            sweep=self.settings.sweep,
+            error=error,
+            run_start=self.run_start if self.state == "running" else None,
         )
 
     def _handle(self, req: m.ControlRequest) -> m.ControlReply:
@@ -177,8 +216,13 @@ class FpgaSim:
     def start_run(self) -> None:
         s = self.settings
         self.run_id = time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
-        self.emu = FpgaEmulator(self.table, s.adc, s.sweep, s.instrument, self.run_id)
+        seed = secrets.randbits(63) if s.adc.seed is None else s.adc.seed + self._runs
+        self._runs += 1
+        self.emu = FpgaEmulator(self.table, s.adc, s.sweep, s.instrument, self.run_id, seed)
         from afm_core.cli import software_version
+
+        config = json.loads(s.model_dump_json())
+        config["adc"]["seed"] = seed  # this run's noise, reproducible from its record
 
         start = m.RunStart.make(
             instrument=s.instrument,
@@ -188,8 +232,9 @@ class FpgaSim:
             software_version=software_version(),
             sample_rate_hz=s.adc.sample_rate_hz,
             chunk_samples=s.adc.chunk_samples,
-            config=json.loads(s.model_dump_json()),
+            config=config,
         )
+        self.run_start = start
         self.pubs[keys.RUN_START].put(m.encode(start))
         self.state = "running"
         self.pacer.restart()
@@ -213,19 +258,37 @@ class FpgaSim:
             reason=reason,
             chunks=self.emu.chunk,
             samples=self.emu.sample,
+            overrun_samples=self.emu.overrun_samples,
         )
         self.pubs[keys.RUN_STOP].put(m.encode(stop))
         self.state = "idle"
         log.info("run %s %s (%s): %d chunks", self.run_id, status, reason, self.emu.chunk)
 
     def tick(self) -> None:
-        """One chunk of the running emulator (and its truth), paced."""
+        """One chunk of the running emulator (and its truth), on the sample clock.
+
+        A chunk is handed over once its last sample has been taken. A loop that has
+        fallen more than ``fifo_chunks`` behind the clock (the machine was busy) drops
+        the chunks it missed, as a DMA FIFO overruns: counted here (``overruns``,
+        ``overrun_samples``) and in the next chunk, which starts after them."""
         emu = self.emu
         assert emu is not None
-        fs = self.settings.adc.sample_rate_hz
-        self.pacer.wait_until(emu.sample / fs)
+        adc = self.settings.adc
+        n, fs = adc.chunk_samples, adc.sample_rate_hz
+        now = self.pacer.elapsed()
+        if now is not None:
+            behind = math.floor(now * fs / n) - (emu.sample // n + 1)
+            if behind > self.settings.fifo_chunks:
+                emu.skip(behind)
+                self.counters["overruns"] += 1
+                self.counters["overrun_chunks"] += behind
+                self.counters["overrun_samples"] += behind * n
+                if emu.done:
+                    self.stop_run("completed", f"{self.settings.sweep.repeats} sweep(s) done")
+                    return
+        self.pacer.wait_until((emu.sample + n) / fs)
         t0 = time.perf_counter()
-        outputs = [(n, msg, m.encode(msg, a)) for n, msg, a in emu.step(time.time_ns())]
+        outputs = emu.frames(time.time_ns())
         t1 = time.perf_counter()
         for name, msg, payload in outputs:
             if name == keys.RAW and msg.seq in self.settings.drop_chunks:
@@ -236,12 +299,40 @@ class FpgaSim:
         t2 = time.perf_counter()
         self.counters["generate_us"] += int(1e6 * (t1 - t0))
         self.counters["publish_us"] += int(1e6 * (t2 - t1))
-        self.counters["samples_published"] = emu.sample
+        self.counters["samples_published"] = emu.sample - emu.overrun_samples
         if emu.done:
             self.stop_run("completed", f"{self.settings.sweep.repeats} sweep(s) done")
 
+    def wait_for_consumers(self, stopper: Stopper) -> bool:
+        """Before the first run: until every service of ``wait_for`` has beaten (heard on
+        its status key) and the raw stream has a matching subscriber (Zenoh's matching
+        status), or ``wait_s`` has passed. A restarted fpga_sim finds them at once."""
+        want = set(self.settings.wait_for)
+        if not want:
+            return True
+        heard: set[str] = set()
+
+        def on_status(key: str, payload: bytes) -> None:
+            heard.add(key.rsplit("/", 1)[-1])
+
+        self.session.subscribe(keys.status(self.settings.instrument, "*"), on_status)
+        deadline = time.monotonic() + self.settings.wait_s
+        raw = self.pubs[keys.RAW]
+        while not (want <= heard and raw.matched):
+            if time.monotonic() >= deadline or stopper.stopped:
+                log.warning(
+                    "starting without %s after %.0f s",
+                    sorted(want - heard) or "a raw subscriber",
+                    self.settings.wait_s,
+                )
+                return False
+            stopper.wait(0.02)
+        log.info("consumers ready: %s", ", ".join(sorted(want)))
+        return True
+
     def serve(self, stopper: Stopper) -> int:
         if self.settings.autostart:
+            self.wait_for_consumers(stopper)
             self.start_run()
         while not stopper.stopped:
             try:
@@ -295,12 +386,41 @@ def build_parser() -> argparse.ArgumentParser:
         default=da.snr_db,
         help="photodetector noise, dB under a one-gap sine (default: %(default)s; inf: none)",
     )
-    a.add_argument("--seed", type=int, default=da.seed)
+    a.add_argument(
+        "--seed",
+        type=int,
+        default=da.seed,
+        help="noise seed of the first run, run k uses SEED + k (default: fresh each run; "
+        "the seed used is in the run's run/start config)",
+    )
+    a.add_argument(
+        "--fifo-chunks",
+        type=int,
+        default=FpgaSimSettings().fifo_chunks,
+        help="chunks the emulated DMA FIFO holds before it overruns (default: %(default)s)",
+    )
+    a.add_argument(
+        "--wait-for",
+        action="append",
+        default=[],
+        metavar="SERVICE",
+        help="before the first run, wait for SERVICE's status beat (repeatable; afm up "
+        "names its consumers) and a raw subscriber",
+    )
+    a.add_argument(
+        "--wait-s",
+        type=float,
+        default=FpgaSimSettings().wait_s,
+        metavar="SECONDS",
+        help="the longest that wait lasts (default: %(default)s)",
+    )
     a.add_argument(
         "--pace",
         choices=["realtime", "max"],
         default="realtime",
-        help="realtime (default) or as fast as the network takes it",
+        help="realtime (default: an instrument's clock, which never waits; what a link "
+        "cannot take is dropped and counted) or max (a test bench: as fast as the slowest "
+        "subscriber takes it, nothing lost)",
     )
     a.add_argument("--exit-when-done", action="store_true", help="exit after the repeats")
     a.add_argument("--idle", action="store_true", help="wait for a start command")
@@ -339,6 +459,9 @@ def settings_from_args(args: argparse.Namespace) -> FpgaSimSettings:
         exit_when_done=args.exit_when_done,
         autostart=not args.idle,
         drop_chunks=args.drop_chunk,
+        fifo_chunks=args.fifo_chunks,
+        wait_for=args.wait_for,
+        wait_s=args.wait_s,
     )
 
 

@@ -151,6 +151,7 @@ class Recorder:
         self._lost_in_files = 0
         self._raw_topic_suffix = "/" + keys.RAW
         self._last_seq: dict[str, tuple[str, int]] = {}  # key -> (run id, seq)
+        self._started: set[str] = set()  # runs whose RunStart is recorded
 
     def handle(self, key: str, payload: bytes, t_ns: int) -> None:
         if payload[:4] == m.MAGIC and not m.intact(payload):
@@ -159,6 +160,11 @@ class Recorder:
             self.counters["corrupt"] += 1
             return
         info = mcap_io.peek(payload)
+        if info is not None and info.schema == "afm.RunStart":
+            if info.run_id in self._started:  # live and from the state: once
+                self.counters["run_start_duplicates"] += 1
+                return
+            self._started.add(info.run_id)
         if info is not None:
             self._track(key, info)
         if key.endswith(self._raw_topic_suffix) and (
@@ -312,6 +318,20 @@ def finish_torn(out: Path, counters: Counter[str]) -> list[Path]:
     return done
 
 
+def join_run(session: Session, instrument: str, rec: Recorder, timeout: float = 2.0) -> None:
+    """A recorder that joins a run under way still records its run/start: fpga_sim's
+    read-only state carries it (the live one, if it also arrives, is recorded once)."""
+    try:
+        replies = session.query(keys.key(instrument, keys.STATE), b"", timeout=timeout)
+        for raw in replies:
+            start = m.ControlReply.model_validate_json(raw).run_start
+            if start is not None:
+                rec.counters["run_start_from_state"] += 1
+                rec.intake.put(keys.key(instrument, keys.RUN_START), m.encode(start))
+    except Exception as exc:  # no fpga_sim yet, or a reply of another shape: nothing missed
+        log.info("no run under way learnt from %s: %s", keys.STATE, exc)
+
+
 def main(settings: RecorderSettings, instrument: str, transport: TransportConfig) -> int:
     from afm_core.cli import software_version
 
@@ -336,6 +356,7 @@ def main(settings: RecorderSettings, instrument: str, transport: TransportConfig
     ):
         for name in settings.names:
             session.subscribe(keys.key(instrument, name), rec.intake.put)
+        join_run(session, instrument, rec)
         rec.run(stopper)
     rec.drain_and_close()  # the session is closed: nothing more arrives
     counts = rec.counts()

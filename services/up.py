@@ -139,13 +139,19 @@ def children(args: argparse.Namespace) -> list[Child]:
     fpga = ["--pace", args.pace, "-q", "--preset", args.preset]
     if args.y is not None:
         fpga += ["--y", str(args.y)]
-    kids.append(Child("fpga_sim", service(args, "fpga_sim", *fpga, hub=True)))
+    fpga_sim = Child("fpga_sim", [])
+    kids.append(fpga_sim)
     kids.append(Child("featurizer", service(args, "featurizer")))
     if args.model or (not args.no_inference and default_model_exists()):
         model = ["--model", args.model] if args.model else []
         kids.append(Child("inference", service(args, "inference", *model)))
     elif not args.no_inference:
         log.warning("no shipped model in this installation: inference not started (--model)")
+    # the first run starts once every consumer listens: none misses its start
+    for kid in kids:
+        if kid.name not in ("router", "fpga_sim"):
+            fpga += ["--wait-for", kid.name]
+    fpga_sim.argv = service(args, "fpga_sim", *fpga, hub=True)
     return kids
 
 
@@ -193,7 +199,8 @@ class StatusLine:
         parts = []
         if f:
             msps = f.rates.get("samples_published", 0) / 1e6
-            parts.append(f"fpga_sim {f.state} {msps:6.1f} MS/s")
+            overruns = f.counters.get("overruns", 0)
+            parts.append(f"fpga_sim {f.state} {msps:6.1f} MS/s overruns {overruns}")
         if z:
             c = z.counters
             parts.append(

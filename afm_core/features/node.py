@@ -157,6 +157,11 @@ class FeaturizerNode:
             periods = round(lost * chunk.drive_frequency_hz / chunk.sample_rate_hz)
             self.counters["gaps"] += 1
             self.counters["samples_lost"] += lost
+            if chunk.seq == self._last_seq + 1 and lost == chunk.overrun_samples:
+                # the source dropped them (its FIFO overran) and says so; a seq gap is
+                # loss on the way (counted in gaps and samples_lost alone)
+                self.counters["source_overruns"] += 1
+                self.counters["source_overrun_samples"] += lost
             self.counters["periods_lost"] += periods
             self.counters["windows_lost"] += periods // self.config.thin
         if gap or self._last_seq is None or cut != self._cut:

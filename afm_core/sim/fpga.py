@@ -3,13 +3,22 @@
 The cantilever is held at a fixed distance from the sample while the dither drive
 frequency steps through a sweep at constant amplitude; the photodetector deflection is
 sampled at 250 MS/s by a 14-bit ADC and delivered in chunks. Here the deflection at each
-step is the simulator's steady orbit (computed once, :func:`build_table`), read at the
-drive phase of every sample, so the signal is phase-continuous across chunks and steps;
-white photodetector noise is added and the sum quantised.
+step is the simulator's steady orbit (computed once, :func:`build_table`).
 
-The noise is drawn once into a table of 2^22 Gaussian samples (17 ms at 250 MS/s) that
-each chunk reads from a random offset: a Gaussian generator per sample runs at about
-100 MS/s here, below the real-time rate this emulator must beat.
+What makes it cheap (a chunk in well under a third of its 1.05 ms, on one thread): each
+step plays at a frequency chosen so that a whole number of periods P fills a whole
+number of samples L <= ``MAX_CYCLE`` exactly (the best such P/L near the planned
+frequency: over 150-190 kHz at 250 MS/s the median error is 0.05 Hz, the worst 1.4 Hz
+or 9 ppm, a quarter of a percent of the resonance's width at Q = 300). So the clean
+signal of a step is one precomputed periodic buffer of L samples, and a chunk is a
+circular read of it plus a noise add and a rounding, written straight into the frame
+that is published. The chunk says the frequency it really plays, so every consumer
+cuts periods exactly. A step starts at the sample of its buffer whose phase is nearest
+the drive phase reached (phase-continuous within 1/L of a period).
+
+The noise is a table of 2^22 Gaussian samples (17 ms at 250 MS/s) drawn for each run
+from its seed, read by each chunk from an offset drawn from the same seed: a Gaussian
+generator per sample runs at about 100 MS/s here, below the real-time rate.
 """
 
 from __future__ import annotations
@@ -31,12 +40,11 @@ from afm_core.sim.sweep import SweepResult, run_sweep, sweep_omegas
 from afm_core.sim.truth import ModeRule
 
 NOISE_TABLE = 1 << 22
-#: Orbit table length (a power of two) and the fixed-point drive phase: 32 fractional
-#: bits of a table step, so sample positions are integer arithmetic without a modulo.
-TABLE_BITS = 11
-TABLE = 1 << TABLE_BITS
-PHASE_BITS = TABLE_BITS + 32
-PHASE_ONE = 1 << PHASE_BITS  # one drive period
+#: Orbit table length: each steady orbit resampled (band-limited) onto this many phases
+TABLE = 1 << 11
+#: Longest periodic buffer of a step, samples (256 KiB of float32; 52 MB for the default
+#: sweep's 200 steps)
+MAX_CYCLE = 1 << 16
 
 
 class AdcConfig(BaseModel):
@@ -63,7 +71,12 @@ class AdcConfig(BaseModel):
     orbit_points: Annotated[
         int, Field(description="Samples per period of the orbit table read at each phase", ge=64)
     ] = 1500
-    seed: Annotated[int, Field(description="Noise seed")] = 0
+    seed: Annotated[
+        int | None,
+        Field(
+            description="Noise seed of the first run (run k uses seed + k); null: fresh each run"
+        ),
+    ] = None
 
     @property
     def volts_per_lsb(self) -> float:
@@ -119,37 +132,94 @@ def build_table(
     return SweepTable(result, orbit, rule or ModeRule())
 
 
-@nb.njit(cache=True, nogil=True, parallel=True)
-def _synth(tab, pos0, dpos, noise, noise_offset, lo, hi, out):
-    """out[i] = quantised(tab at phase pos0 + i dpos, linear, + noise), in ADC counts.
+def cycle(samples_per_period: float, max_len: int = MAX_CYCLE) -> tuple[int, int]:
+    """(P, L): P whole periods in L whole samples, P / L nearest 1 / samples_per_period
+    with L <= max_len (and P, L coprime, so the buffer holds every phase k / L once)."""
+    if not 2 <= samples_per_period <= max_len:
+        raise ValueError(f"{samples_per_period} samples a period: outside 2..{max_len}")
+    p = np.arange(1, int(max_len // samples_per_period) + 1)
+    length = np.maximum(np.rint(p * samples_per_period), 1)
+    err = np.abs(p / length - 1 / samples_per_period)
+    best = int(np.argmin(err))  # the smallest P of the best error: argmin takes the first
+    P, L = int(p[best]), int(length[best])
+    g = math.gcd(P, L)
+    return P // g, L // g
 
-    tab: float32[TABLE + 1] in counts; pos0, dpos: fixed-point phases (PHASE_BITS per
-    period). Integer phase, a contiguous noise read, no division: the loop vectorises
-    (measured here: 1.2 GS/s on two threads, 0.8 with a float phase and a modulo).
+
+@dataclass(frozen=True)
+class StepSignal:
+    """One step's clean signal: ``P`` drive periods in ``counts`` (float32[L], ADC counts
+    before noise and rounding; sample k at drive phase 2 pi (k P mod L) / L)."""
+
+    P: int
+    counts: np.ndarray
+
+    @property
+    def L(self) -> int:  # noqa: N802 (the period count's partner, as in P / L)
+        return self.counts.shape[0]
+
+    def position_at(self, phase_fraction: float) -> int:
+        """The sample whose drive phase is nearest ``phase_fraction`` (of a period)."""
+        k = round(phase_fraction * self.L) % self.L
+        return k * pow(self.P, -1, self.L) % self.L if self.L > 1 else 0
+
+    def phase_at(self, pos: int) -> float:
+        """Drive phase of sample ``pos``, as a fraction of a period in [0, 1)."""
+        return (pos * self.P % self.L) / self.L
+
+
+def step_signal(table_counts: np.ndarray, samples_per_period: float) -> StepSignal:
+    """The periodic buffer of one orbit (``table_counts``: float32[TABLE + 1], its phase-0
+    point repeated), read with linear interpolation at every sample's phase."""
+    P, L = cycle(samples_per_period)
+    frac = (np.arange(L, dtype=np.int64) * P % L) / L * TABLE
+    j = np.minimum(frac.astype(np.int64), TABLE - 1)
+    a = table_counts[j].astype(np.float64)
+    counts = a + (frac - j) * (table_counts[j + 1] - a)
+    return StepSignal(P, counts.astype(np.float32))
+
+
+@nb.njit(cache=True, nogil=True)
+def _synth(clean, pos, noise, noise_offset, lo, hi, out):
+    """out[i] = round(clip(clean[(pos + i) % L] + noise[noise_offset + i], lo, hi)), in
+    ADC counts (lo, hi: float32); returns the position after the last sample.
+
+    No modulo and no branch inside the loops, a contiguous run of the buffer at a time,
+    and the rounding as a truncation of a positive float32: each run vectorises
+    (measured here: 0.043 ms a 262 144-sample chunk, 12x a float floor and an int clip).
     """
-    mask = noise.shape[0] - 1
-    pmask = PHASE_ONE - 1
-    frac = np.float32(1.0 / 4294967296.0)
-    for i in nb.prange(out.shape[0]):
-        pos = (pos0 + i * dpos) & pmask
-        j = pos >> 32
-        fr = np.float32(pos & 0xFFFFFFFF) * frac
-        a = tab[j]
-        v = a + fr * (tab[j + 1] - a) + noise[(noise_offset + i) & mask]
-        c = math.floor(v + np.float32(0.5))
-        if c < lo:
-            c = lo
-        elif c > hi:
-            c = hi
-        out[i] = c
+    n = out.shape[0]
+    L = clean.shape[0]
+    shift = np.float32(0.5) - lo  # clip(v) - lo + 0.5 >= 0.5: truncation is rounding
+    base = np.int32(lo)
+    i = 0
+    while i < n:
+        run = min(n - i, L - pos)
+        c = clean[pos : pos + run]
+        z = noise[noise_offset + i : noise_offset + i + run]
+        o = out[i : i + run]
+        for j in range(run):
+            v = min(max(c[j] + z[j], lo), hi)
+            o[j] = np.int32(v + shift) + base
+        i += run
+        pos += run
+        if pos == L:
+            pos = 0
+    return pos
+
+
+#: (key name, message, payload): what fpga_sim publishes for one chunk
+Frame = tuple[str, m.Message, bytes | bytearray]
 
 
 class FpgaEmulator:
     """Plays a sweep table as raw chunks. Pure: time comes in, messages go out.
 
-    Each :meth:`step` returns the (key name, message, arrays) triples to publish for
-    the next chunk: a Truth first when a sweep step begins, then the RawChunk; an empty
-    list once the plan's repeats are done.
+    :meth:`frames` returns the (key name, message, payload) triples to publish for the
+    next chunk: a Truth first when a sweep step begins, then the RawChunk, its frame
+    written in place and sealed; an empty list once the plan's repeats are done.
+    :meth:`skip` is an overrun: the ADC's samples of whole chunks that were never handed
+    over; the next chunk says how many (``overrun_samples``) and starts after them.
     """
 
     def __init__(
@@ -159,6 +229,7 @@ class FpgaEmulator:
         plan: m.SweepPlan,
         instrument: str,
         run_id: str,
+        seed: int | None = None,
     ) -> None:
         self.table, self.adc, self.plan = table, adc, plan
         self.instrument, self.run_id = instrument, run_id
@@ -166,33 +237,52 @@ class FpgaEmulator:
         self._chunks_per_step = max(
             1, math.ceil(plan.dwell_s * adc.sample_rate_hz / adc.chunk_samples)
         )
-        rng = np.random.default_rng(adc.seed)
         params = table.result.params
         if adc.snr_db is None:
             sigma = 0.0
         else:
             sigma = params.gap_nm / math.sqrt(2) / 10 ** (adc.snr_db / 20)
         self.noise_rms_nm = sigma
+        self.seed = seed if seed is not None else (adc.seed or 0)
+        rng = np.random.default_rng(self.seed)
         inv_lsb = 1.0 / (adc.volts_per_lsb * adc.nm_per_volt)
-        # both tables in ADC counts, so a sample is a lookup, an add and a rounding
-        self._noise = (rng.standard_normal(NOISE_TABLE) * sigma * inv_lsb).astype(np.float32)
-        self._tab = (table.table_nm * inv_lsb).astype(np.float32)
+        n = adc.chunk_samples
+        # both in ADC counts, so a sample is a read, an add and a rounding
+        if sigma > 0:
+            size = max(NOISE_TABLE, 2 * n)
+            self._noise = (rng.standard_normal(size) * (sigma * inv_lsb)).astype(np.float32)
+        else:
+            self._noise = np.zeros(n, dtype=np.float32)
         self._rng = rng
-        self._lo, self._hi = -(2 ** (adc.adc_bits - 1)), 2 ** (adc.adc_bits - 1) - 1
+        tab = (table.table_nm * inv_lsb).astype(np.float32)
+        self._clip = (
+            np.float32(-(2 ** (adc.adc_bits - 1))),
+            np.float32(2 ** (adc.adc_bits - 1) - 1),
+        )
+        fs = adc.sample_rate_hz
+        f0 = table.result.f0_hz
+        self._signals = [step_signal(tab[st.index], fs / (st.omega * f0)) for st in self._steps]
+        # load the compiled kernel now, not on the clock's first chunk (~0.1 s)
+        _synth(self._signals[0].counts, 0, self._noise, 0, *self._clip, np.empty(1, np.int16))
         self._y_nm = params.y * params.gap_nm
-        self._phase = 0  # drive phase at the next sample, fixed point (PHASE_ONE a period)
+        self._phase = 0.0  # drive phase at the next sample, fraction of a period
+        self._at = 0  # position in the current step's buffer
         self.sample = 0  # index of the next sample since run start
-        self.chunk = 0  # chunks published
+        self.chunk = 0  # chunks handed over (the raw seq)
         self.repeat = 0
+        self.overrun_samples = 0  # samples never handed over, this run
+        self._lost = 0  # overrun samples since the last chunk handed over
         self._pos = 0  # position in self._steps
         self._left = self._chunks_per_step
+        self._step_first = 0
         self._truth_seq = 0
         self._step_count = 0
+        self._truth_due = True
 
     @property
     def phase(self) -> float:
         """Drive phase at the next sample, rad in [0, 2 pi)."""
-        return 2 * math.pi * self._phase / PHASE_ONE
+        return 2 * math.pi * self._phase
 
     @property
     def chunks_per_step(self) -> int:
@@ -201,6 +291,15 @@ class FpgaEmulator:
     @property
     def done(self) -> bool:
         return self.plan.repeats > 0 and self.repeat >= self.plan.repeats
+
+    def cycle_samples(self, step: int) -> int:
+        """L, the length of a step's periodic buffer, samples."""
+        return self._signals[step].L
+
+    def frequency_hz(self, step: int | None = None) -> float:
+        """The drive frequency a step really plays (P fs / L), Hz."""
+        sig = self._signals[self._pos if step is None else step]
+        return sig.P * self.adc.sample_rate_hz / sig.L
 
     def _truth(self, step: Step, t_ns: int) -> m.Truth:
         r = self.table.result
@@ -215,9 +314,9 @@ class FpgaEmulator:
             step=self._step_count,
             direction=step.direction,
             repeat=self.repeat,
-            first_sample=self.sample,
+            first_sample=self._step_first,
             n_samples=self._chunks_per_step * self.adc.chunk_samples,
-            drive_frequency_hz=float(r.drive_frequency_hz[i]),
+            drive_frequency_hz=self.frequency_hz(),
             omega=step.omega,
             rms_q_nm=[float(v * gap) for v in r.rms_q[i]],
             ratio_q2=float(r.ratio(2)[i]),
@@ -233,22 +332,48 @@ class FpgaEmulator:
         self._truth_seq += 1
         return truth
 
-    def step(self, t_ns: int) -> list[tuple[str, m.Message, dict[str, np.ndarray] | None]]:
-        """The messages of the next chunk (publish time ``t_ns``)."""
+    def _advance(self) -> None:
+        """One chunk's worth of samples has passed: the drive phase, the step schedule."""
+        n = self.adc.chunk_samples
+        sig = self._signals[self._pos]
+        self._at = (self._at + n) % sig.L
+        self._phase = sig.phase_at(self._at)
+        self.sample += n
+        self._left -= 1
+        if self._left == 0:
+            self._left = self._chunks_per_step
+            self._step_count += 1
+            self._step_first = self.sample
+            self._truth_due = True
+            self._pos += 1
+            if self._pos == len(self._steps):
+                self._pos = 0
+                self.repeat += 1
+            self._at = self._signals[self._pos].position_at(self._phase)
+            self._phase = self._signals[self._pos].phase_at(self._at)
+
+    def skip(self, chunks: int) -> None:
+        """An overrun: ``chunks`` chunks of samples taken and never handed over."""
+        for _ in range(chunks):
+            if self.done:
+                return
+            self._lost += self.adc.chunk_samples
+            self.overrun_samples += self.adc.chunk_samples
+            self._advance()
+
+    def frames(self, t_ns: int) -> list[Frame]:
+        """The messages of the next chunk (publish time ``t_ns``), encoded."""
         if self.done:
             return []
-        out: list[tuple[str, m.Message, dict[str, np.ndarray] | None]] = []
+        out: list[Frame] = []
         step = self._steps[self._pos]
-        if self._left == self._chunks_per_step:
-            out.append((keys.TRUTH, self._truth(step, t_ns), None))
+        if self._truth_due:
+            truth = self._truth(step, t_ns)
+            out.append((keys.TRUTH, truth, m.encode(truth)))
+            self._truth_due = False
         n = self.adc.chunk_samples
         fs = self.adc.sample_rate_hz
-        f = step.omega * self.table.result.f0_hz
-        samples = np.empty(n, dtype=np.int16)
-        dpos = round(f / fs * PHASE_ONE)
-        offset = int(self._rng.integers(0, NOISE_TABLE))
-        tab = self._tab[step.index]
-        _synth(tab, self._phase, dpos, self._noise, offset, self._lo, self._hi, samples)
+        sig = self._signals[self._pos]
         chunk = m.RawChunk.make(
             instrument=self.instrument,
             run_id=self.run_id,
@@ -260,21 +385,24 @@ class FpgaEmulator:
             adc_bits=self.adc.adc_bits,
             volts_per_lsb=self.adc.volts_per_lsb,
             nm_per_volt=self.adc.nm_per_volt,
-            drive_frequency_hz=dpos * fs / PHASE_ONE,  # exactly what was synthesised
+            drive_frequency_hz=self.frequency_hz(),  # exactly what is synthesised
             drive_phase_rad=self.phase,
             drive_amplitude_nm=self._y_nm,
             sweep_step=self._step_count,
+            overrun_samples=self._lost,
         )
-        out.append((keys.RAW, chunk, {"samples": samples}))
-        self._phase = (self._phase + n * dpos) % PHASE_ONE
-        self.sample += n
+        buf, views = m.frame(chunk, {"samples": (n,)})
+        noise_at = int(self._rng.integers(0, self._noise.shape[0] - n + 1))
+        _synth(sig.counts, self._at, self._noise, noise_at, *self._clip, views["samples"])
+        out.append((keys.RAW, chunk, m.seal(buf)))
         self.chunk += 1
-        self._left -= 1
-        if self._left == 0:
-            self._left = self._chunks_per_step
-            self._step_count += 1
-            self._pos += 1
-            if self._pos == len(self._steps):
-                self._pos = 0
-                self.repeat += 1
+        self._lost = 0
+        self._advance()
         return out
+
+    def step(self, t_ns: int) -> list[tuple[str, m.Message, dict[str, np.ndarray] | None]]:
+        """:meth:`frames` with each raw chunk's samples as an array (tests, offline use)."""
+        return [
+            (name, msg, m.decode(payload).arrays if name == keys.RAW else None)
+            for name, msg, payload in self.frames(t_ns)
+        ]

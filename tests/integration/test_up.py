@@ -18,7 +18,7 @@ def _port() -> str:
 
 def test_up_runs_the_pipeline_and_stops_cleanly() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "afm_core.cli", "up", "--port", _port(), "--duration", "12"],
+        [sys.executable, "-m", "afm_core.cli", "up", "--port", _port(), "--duration", "20"],
         capture_output=True,
         text=True,
         timeout=120,

@@ -74,7 +74,9 @@ def test_scalars_match_the_simulators_truth(small_table) -> None:
     amp = cat(periods, "amplitude_nm")
     r = table.result
     for s in range(r.n_steps):
-        sel = np.abs(f - r.drive_frequency_hz[s]) < 1e-3
+        # the emulator plays each step at the nearest whole-periods-in-whole-samples
+        # frequency: within 10 ppm of the plan
+        sel = np.abs(f - r.drive_frequency_hz[s]) < 1e-5 * r.drive_frequency_hz[s]
         assert sel.sum() > 10
         # bin means of 128 bins smooth the orbit's sharpest turn a little: 0.5 %
         assert np.median(amp[sel]) == pytest.approx(r.amplitude[s] * r.nm_per_unit, rel=5e-3)
@@ -266,3 +268,38 @@ def test_compiled_windows_equal_filtering_the_whole_period() -> None:
     for w in range(3):
         slow = d.window_at(x, b0[w], b1[w], 300, FS, 0.0024)
         np.testing.assert_allclose(fast[w], slow, rtol=1e-4, atol=1e-3 * np.abs(slow).max())
+
+
+def test_a_source_overrun_is_counted_as_a_gap_of_exactly_what_it_lost(small_table) -> None:
+    """fpga_sim's FIFO overruns: the next chunk starts after the lost samples and says how
+    many; the featurizer counts exactly those, apart from loss on the way (a seq gap)."""
+    from afm_core.sim.fpga import AdcConfig, FpgaEmulator
+
+    plan, table = small_table
+    emu = FpgaEmulator(table, AdcConfig(chunk_samples=65536), plan, "sim0", "r", seed=3)
+    node = FeaturizerNode()
+    for i in range(12):
+        if i == 5:
+            emu.skip(2)  # the source fell behind: two chunks never handed over
+        for name, _, payload in emu.frames(0):
+            if name == keys.RAW and i != 9:  # chunk 9 lost on the way
+                node.process_payload(payload, 0)
+    c = node.counters
+    assert c["source_overruns"] == 1 and c["source_overrun_samples"] == 2 * 65536
+    assert c["gaps"] == 2 and c["samples_lost"] == 3 * 65536
+    assert c["rejected"] == 0 and c["chunks_ok"] == 11
+
+
+def test_a_corrupt_chunk_is_refused_and_counted_and_the_stream_goes_on(small_table) -> None:
+    """A byte changed after sealing: refused as corrupt; the next good chunk is a gap."""
+    plan, table = small_table
+    payloads = raw_payloads(table, plan, n_chunks=6)
+    node = FeaturizerNode()
+    for i, (_, _, p) in enumerate(payloads):
+        if i == 3:
+            p = bytearray(p)
+            p[-200] ^= 0x01
+        node.process_payload(bytes(p), 0)
+    c = node.counters
+    assert c["rejected_corrupt"] == 1 and c["rejected"] == 1
+    assert c["chunks_ok"] == 5 and c["gaps"] == 1 and c["samples_lost"] == 65536

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from afm_core import keys
-from afm_core.sim.fpga import AdcConfig, FpgaEmulator
+from afm_core.sim.fpga import MAX_CYCLE, AdcConfig, FpgaEmulator, cycle
 
 
 def play(table, plan, n, **adc):
@@ -25,11 +25,16 @@ def test_signal_is_the_orbit_at_each_samples_drive_phase(small_table) -> None:
         table.table_nm[:, : -1 : 2048 // 512][:, :1], table.orbit_nm[:, :1], atol=1e-4
     )
     lsb = emu.adc.volts_per_lsb * emu.adc.nm_per_volt
-    phase = 0.0
+    phase, step = 0.0, 0
     for parts in steps:
         name, chunk, arrays = parts[-1]
         assert name == keys.RAW
-        assert chunk.drive_phase_rad == pytest.approx(phase, abs=1e-9)
+        # exact within a step; a new step starts at its buffer's sample nearest the phase
+        # reached (within half of one of its L samples' phase steps)
+        tol = 1e-9 if chunk.sweep_step == step else math.pi / emu.cycle_samples(chunk.sweep_step)
+        step = chunk.sweep_step
+        assert abs((chunk.drive_phase_rad - phase + np.pi) % (2 * np.pi) - np.pi) <= tol
+        phase = chunk.drive_phase_rad
         orbit = table.table_nm[chunk.sweep_step, :-1]
         n_tab = orbit.size
         i = np.arange(chunk.n_samples)
@@ -40,11 +45,41 @@ def test_signal_is_the_orbit_at_each_samples_drive_phase(small_table) -> None:
         j = np.floor(pos).astype(int)
         expect = orbit[j] + (pos - j) * (orbit[(j + 1) % n_tab] - orbit[j])
         got = arrays["samples"] * lsb
-        assert np.max(np.abs(got - expect)) <= 0.5 * lsb + 1e-6  # quantisation only
+        # quantisation only (half an LSB, and float32 rounding of the sum: 1 % of one)
+        assert np.max(np.abs(got - expect)) <= 0.51 * lsb
         phase = math.fmod(
             phase + 2 * np.pi * chunk.drive_frequency_hz * chunk.n_samples / chunk.sample_rate_hz,
             2 * np.pi,
         )
+
+
+def test_each_step_plays_whole_periods_in_whole_samples_near_its_frequency(small_table):
+    """The periodic buffer: P periods in L samples, within 10 ppm of the plan, coprime."""
+    plan, table = small_table
+    emu = FpgaEmulator(table, AdcConfig(chunk_samples=65536), plan, "sim0", "r")
+    for i, st in enumerate(table.steps()):
+        planned = st.omega * table.result.f0_hz
+        assert emu.frequency_hz(i) == pytest.approx(planned, rel=1e-5)
+        P, L = cycle(250e6 / planned)
+        assert math.gcd(P, L) == 1 and L <= MAX_CYCLE
+        assert emu.frequency_hz(i) == P * 250e6 / L
+
+
+def test_an_overrun_is_a_jump_the_next_chunk_declares(small_table) -> None:
+    """skip(): samples taken and never handed over; seq steps by one, first_sample by the
+    chunk plus the lost samples, which the chunk states; the phase runs on."""
+    plan, table = small_table
+    emu = FpgaEmulator(table, AdcConfig(chunk_samples=65536), plan, "sim0", "r")
+    ref = FpgaEmulator(table, AdcConfig(chunk_samples=65536), plan, "sim0", "r")
+    a = emu.step(0)[-1][1]
+    emu.skip(3)
+    b = emu.step(0)[-1][1]
+    ref_chunks = [p[-1][1] for p in (ref.step(0) for _ in range(5))]
+    assert (a.seq, b.seq) == (0, 1)
+    assert b.overrun_samples == 3 * 65536 and a.overrun_samples == 0
+    assert b.first_sample == a.first_sample + 4 * 65536 == ref_chunks[4].first_sample
+    assert b.drive_phase_rad == pytest.approx(ref_chunks[4].drive_phase_rad, abs=1e-9)
+    assert emu.overrun_samples == 3 * 65536
 
 
 def test_chunks_carry_their_place_and_calibration(small_table) -> None:
@@ -67,10 +102,14 @@ def test_chunks_carry_their_place_and_calibration(small_table) -> None:
 
 
 def test_noise_level_and_determinism(small_table) -> None:
+    """The noise has its level, is the same for the same seed, and differs between seeds
+    (each run draws its own)."""
     plan, table = small_table
     _, clean = play(table, plan, 2, snr_db=None)
-    emu, noisy = play(table, plan, 2, snr_db=40.0)
-    _, again = play(table, plan, 2, snr_db=40.0)
+    emu, noisy = play(table, plan, 2, snr_db=40.0, seed=7)
+    _, again = play(table, plan, 2, snr_db=40.0, seed=7)
+    _, other = play(table, plan, 2, snr_db=40.0, seed=8)
+    assert not np.array_equal(noisy[1][-1][2]["samples"], other[1][-1][2]["samples"])
     lsb = emu.adc.volts_per_lsb * emu.adc.nm_per_volt
     diff = (noisy[1][-1][2]["samples"].astype(float) - clean[1][-1][2]["samples"]) * lsb
     expected = 10.0 / math.sqrt(2) / 100  # one-gap sine RMS at 40 dB

@@ -684,7 +684,7 @@ class _Session:
         self.inboxes: list[_Inbox] = []
         self.queryables: dict = {}
 
-    def publisher(self, key: str, reliable: bool = True) -> _Pub:
+    def publisher(self, key: str, reliable: bool = True, block: bool = True) -> _Pub:
         return self.pubs.setdefault(key, _Pub())
 
     def inbox(self, key: str, maxsize: int = 32) -> _Inbox:

@@ -106,12 +106,14 @@ def test_report_writes_every_figure_and_a_page_that_links_them(tmp_path, recorde
     page = (tmp_path / "report" / "index.html").read_text()
     assert set(re.findall(r'<img src="([^"]+)"', page)) == names  # relative, each once
     fr = r["figures"]["frequency_response.png"]
-    # every period of the run drawn, the forward sweep and the backward one each about half
+    # every period of the run drawn; forward 6 of the 10 steps, backward 4: the top
+    # frequency, played twice at the turn, reads as forward from the frequencies alone
     n_periods = sum(
         m.decode(x.data).msg.n_periods for x in mcap_io.read_messages(rec, ["*/periods"])
     )
     assert fr["periods"] == fr["drawn"] == n_periods
-    assert abs(fr["forward"] - fr["backward"]) < 0.15 * n_periods
+    assert fr["forward"] == pytest.approx(0.6 * n_periods, rel=0.05)
+    assert fr["backward"] == pytest.approx(0.4 * n_periods, rel=0.05)
     assert r["figures"]["orbits.png"]["forecasts_drawn"] >= 1
     assert r["figures"]["timeline.png"] == {"alerts": counts.get("alerts", 0), "truth_steps": 10}
 

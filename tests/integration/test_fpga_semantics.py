@@ -1,0 +1,82 @@
+"""fpga_sim keeps an instrument's clock: a stalled subscriber does not slow it, and a
+consumer that joins late still learns the run it joined."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.transport import Session, TransportConfig, free_endpoint
+from tests.helpers import log_of, spawn
+from tests.integration.test_record import RECORDER, Tap
+from tests.integration.test_stream import stop
+
+#: a tenth of the real rate, so the test's own peers do not load a CI machine
+FS = 25e6
+FPGA = [sys.executable, "-m", "services.fpga_sim", "-q", "--log-level", "WARNING"]
+FPGA += ["--sample-rate", str(FS), "--chunk", "65536", "--start-hz", "165000"]
+FPGA += ["--stop-hz", "167000", "--step-hz", "1000", "--dwell", "0.02"]
+
+
+def test_a_stalled_subscriber_does_not_slow_the_sample_clock() -> None:
+    """A peer subscribes to raw and never reads: its channel fills and its link backs up.
+    fpga_sim's clock goes on at its rate, with no overrun; the stalled peer has lost
+    chunks (it sees the seq gaps), the source none."""
+    ep = free_endpoint()
+    fpga = spawn([*FPGA, "-l", ep], stdout=None)
+    stalled = Session(TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"]))
+    inbox = stalled.inbox(keys.key("sim0", keys.RAW), maxsize=2)  # never read
+    tap = Tap(ep, name="status/fpga_sim")
+    try:
+        assert tap.wait_for(lambda t: t.status("fpga_sim").get("uptime_s", 0) > 0, 60), (
+            "no status from fpga_sim: " + log_of(fpga)
+        )
+        time.sleep(4.0)  # the clock runs while the subscriber stalls: what is measured
+        first = tap.status("fpga_sim")["counters"]
+        time.sleep(3.0)
+        c = tap.status("fpga_sim")["counters"]
+        published = c["samples_published"] - first["samples_published"]
+        # blocked by the stalled link, the clock would have run on and the loop overrun:
+        # it handed over >= 90 % of ~3 s of samples (a loaded machine may still drop a
+        # little, counted)
+        lost = c.get("overrun_samples", 0) - first.get("overrun_samples", 0)
+        assert published >= 0.9 * FS * 2.0, (published, c)
+        assert lost <= 0.05 * published, c
+        assert c["raw_published"] > inbox.received + 10  # the stalled peer lost chunks
+    finally:
+        tap.close()
+        stalled.close()
+        assert stop(fpga) == 0
+
+
+def test_a_recorder_that_joins_a_run_under_way_records_its_start(tmp_path) -> None:
+    """The run started before the recorder existed; fpga_sim's state carries its RunStart,
+    so the recording still opens with it (once), and its metadata record is written."""
+    from replay import mcap_io
+
+    ep = free_endpoint()
+    fpga = spawn([*FPGA, "-l", ep], stdout=None)
+    tap = Tap(ep, name="status/*")
+    rec = None
+    try:
+        assert tap.wait_for(lambda t: t.status("fpga_sim").get("state") == "running", 60)
+        run_id = tap.status("fpga_sim")["run_id"]
+        rec = spawn([*RECORDER, "-e", ep, "--out", str(tmp_path), "--raw", "off"])
+        waited = tap.wait_for(
+            lambda t: t.status("recorder").get("counters", {}).get("written", 0) > 0, 60
+        )
+        assert waited, "the recorder wrote nothing: " + log_of(rec)
+        assert stop(rec) == 0
+        (path,) = tmp_path.glob("*.mcap")
+        starts = [m.decode(r.data).msg for r in mcap_io.read_messages(path, ["*/run/start"])]
+        assert [s.run_id for s in starts] == [run_id]
+        counts = json.loads(rec.stdout.read().strip().splitlines()[-1])
+        assert counts["run_start_from_state"] == 1
+    finally:
+        tap.close()
+        for p in (rec, fpga):
+            if p is not None and p.poll() is None:
+                p.kill()
