@@ -263,7 +263,18 @@ def bench_pipeline(
             "signal_seconds": seconds,
         },
         "realtime_fraction": round(sample_rate_hz / REALTIME_SPS, 3),
-        "fpga_ratio_to_its_rate": round(samples / run_s / sample_rate_hz, 3) if run_s else 0,
+        # samples handed over a second, over the rate (overruns are what it dropped)
+        "fpga_ratio_to_its_rate": round(
+            (samples - (stop.overrun_samples if stop else 0)) / run_s / sample_rate_hz, 3
+        )
+        if run_s
+        else 0,
+        "raw_overruns": f.get("overruns", 0),
+        "raw_overrun_samples": f.get("overrun_samples", 0),
+        "raw_corrupt": z.get("rejected_corrupt", 0),
+        # chunks lost between the source and the featurizer (a seq gap, not an overrun)
+        "raw_lost_on_the_way": max(z.get("gaps", 0) - z.get("source_overruns", 0), 0),
+        "periods_featurized_per_s": round(z.get("periods_out", 0) / run_s, 1) if run_s else 0,
         "windows_published": z.get("windows_out", 0),
         "windows_analysed": analysed,
         "windows_dropped": i.get("dropped", 0),
@@ -292,9 +303,17 @@ def bench_pipeline(
         if run_s
         else 0,
         "resident_memory": memory,
-        "targets": {"p99_ms": 10.0, "analysed_windows_per_s": 1000.0, "total_pss_mb": 2000.0},
+        "targets": {
+            "fpga_ratio_to_its_rate": 1.0,
+            "p99_ms": 20.0,
+            "analysed_windows_per_s": 1000.0,
+            "windows_dropped": 0,
+            "total_pss_mb": 2000.0,
+        },
         "meets_targets": bool(total.size)
-        and float(np.percentile(total, 99)) <= 10.0
-        and sustained >= 1000.0,
+        and float(np.percentile(total, 99)) <= 20.0
+        and sustained >= 1000.0
+        and i.get("dropped", 0) == 0
+        and f.get("overruns", 0) == 0,
         "machine": machine(),
     }

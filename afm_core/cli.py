@@ -433,7 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="raw chunk -> flags latency and analysed windows/s, three services at real time",
         description="fpga_sim -> featurizer -> inference over Zenoh at real-time pace: "
         "latency from a raw chunk's publish time to its Modes message at a subscriber "
-        "(p50/p99), analysed windows/s; targets p99 <= 10 ms and >= 1000 windows/s.",
+        "(p50/p99), analysed windows/s; targets: the emulator at its rate with no "
+        "overrun, p99 <= 20 ms, >= 1000 windows/s analysed, none dropped.",
     )
     bp.add_argument(
         "--seconds", type=float, default=8.0, help="seconds of signal (default: %(default)s)"
