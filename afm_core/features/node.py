@@ -25,9 +25,8 @@ from afm_core import messages as m
 from afm_core.features.kernels import (
     Derivative,
     copy_counts,
-    harmonic_matrix,
+    harmonic_basis,
     period_scalars,
-    prefix_sums,
     upward_crossings,
 )
 from afm_core.features.ring import RingBuffer, RingOverflowError
@@ -74,11 +73,8 @@ class FeaturizerNode:
         self.ring = RingBuffer(c.capacity, dtype=np.int16)  # ADC counts
         self._scale = 1.0  # nm per count of this run
         self.deriv = Derivative(c.savgol_window, c.savgol_order)
-        harm = harmonic_matrix(c.n_bins, c.harmonic_orders)
-        self._harm_re, self._harm_im = (
-            np.ascontiguousarray(harm.real),
-            np.ascontiguousarray(harm.imag),
-        )
+        self._basis = harmonic_basis(c.n_bins, c.harmonic_orders)
+        self._describe = self.deriv.describe()
         self._margin = self.deriv.half + 3
         self._run: str | None = None
         self._seq_out = {keys.PERIODS: 0, keys.WINDOWS: 0}
@@ -212,31 +208,23 @@ class FeaturizerNode:
         c = self.config
         ring = self.ring
         start, end = ring.start, ring.end
-        b = np.asarray(self._bounds)
+        margin = self._margin
+        # a list of floats (np.float64s): fromiter reads it without numpy's type discovery
+        b = np.fromiter(self._bounds, np.float64, len(self._bounds))
         # a period needs the derivative's margin on both sides inside the buffer
-        usable = b[(b - self._margin >= start)]
-        if usable.size < len(b):  # right after a (re)start: no room before the first period
-            self.counters["periods_skipped"] += len(b) - usable.size
-            self._period += len(b) - usable.size
-        closed = usable[usable + self._margin <= end]
+        usable = b[b - margin >= start]
+        if usable.size < b.size:  # right after a (re)start: no room before the first period
+            self.counters["periods_skipped"] += b.size - usable.size
+            self._period += b.size - usable.size
+        closed = usable[usable + margin <= end]
         outputs: list[Output] = []
         if closed.size >= 2:
             x = ring.view()
             rel = closed - start
             n_per = closed.size - 1
-            amp = np.empty(n_per, dtype=np.float32)
-            low = np.empty(n_per, dtype=np.float32)
-            mean = np.empty(n_per, dtype=np.float32)
-            harm = np.empty((n_per, len(c.harmonic_orders)), dtype=np.float32)
-            cs = np.empty(x.shape[0] + 1, dtype=np.int64)
-            prefix_sums(x, cs)
-            period_scalars(cs, rel, c.n_bins, self._harm_re, self._harm_im, amp, low, mean, harm)
-            scale = np.float32(self._scale)
-            amp *= scale
-            low *= scale
-            mean *= scale
-            harm *= scale
-            index = self._period + np.arange(n_per, dtype=np.int64)
+            amp, low, mean, harm = period_scalars(x, rel, c.n_bins, self._basis, self._scale)
+            first = self._period
+            index = np.arange(first, first + n_per, dtype=np.int64)
             freq = chunk.sample_rate_hz / np.diff(closed)
             scalars = m.PeriodScalars.make(
                 **self._envelope(chunk, keys.PERIODS, t_ns),
@@ -261,7 +249,7 @@ class FeaturizerNode:
                 )
             )
             self.counters["periods_out"] += n_per
-            pick = np.flatnonzero(index % c.thin == 0)
+            pick = np.arange(-first % c.thin, n_per, c.thin)  # where index % thin == 0
             if pick.size:
                 wins = self.deriv.windows(
                     x,
@@ -276,7 +264,7 @@ class FeaturizerNode:
                     n_windows=int(pick.size),
                     points_per_period=c.points_per_period,
                     thin=c.thin,
-                    derivative=self.deriv.describe(),
+                    derivative=self._describe,
                 )
                 outputs.append(
                     (
@@ -294,7 +282,7 @@ class FeaturizerNode:
             self._period += n_per
             usable = usable[n_per:]
         self._bounds = usable.tolist()
-        keep = (usable[0] if usable.size else end) - self._margin - 1
+        keep = (usable[0] if usable.size else end) - margin - 1
         ring.consume(math.floor(keep))
         return outputs
 

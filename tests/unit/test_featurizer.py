@@ -139,6 +139,7 @@ def test_ring_buffer_wraps_round_without_changing_results(small_table) -> None:
     plan, table = small_table
     payloads = raw_payloads(table, plan, n_chunks=40)
     big = FeaturizerNode(FeaturizerConfig(capacity=1 << 22))
+    big.ring.compact = False  # the control: its tail never moves
     small = FeaturizerNode(FeaturizerConfig(capacity=65536 + 20000))
     pb, wb = run(big, payloads)
     ps, ws = run(small, payloads)
@@ -146,6 +147,11 @@ def test_ring_buffer_wraps_round_without_changing_results(small_table) -> None:
     for name in ("period_index", "amplitude_nm", "harmonics_nm"):
         np.testing.assert_array_equal(cat(pb, name), cat(ps, name))
     np.testing.assert_array_equal(cat(wb, "windows"), cat(ws, "windows"))
+    moved = FeaturizerNode()  # the default: the short tail moves to the front every chunk
+    pm, wm = run(moved, payloads)
+    assert moved.ring.wraps >= 38
+    np.testing.assert_array_equal(cat(pb, "harmonics_nm"), cat(pm, "harmonics_nm"))
+    np.testing.assert_array_equal(cat(wb, "windows"), cat(wm, "windows"))
 
 
 def test_ring_buffer_unit() -> None:
