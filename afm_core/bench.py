@@ -277,7 +277,12 @@ def _two_processes(plan, chunk: int, pace: str) -> dict:
                 with lock:
                     stop = seen["stop"]
                     st = seen["status"].get("featurizer")
-                if stop and st and st.counters.get("samples_in", 0) >= stop.samples:
+                if stop and st and st.counters.get("chunks_in", 0) >= stop.chunks:
+                    break
+                # on the clock, chunks a link could not take are gone: once nothing has
+                # come for a second after the stop, the featurizer has all it will get
+                quiet = time.perf_counter() - max(seen["last"], seen["stop_t"])
+                if stop and pace == "realtime" and quiet > 1.0:
                     break
                 time.sleep(0.05)
             elapsed = seen["last"] - t0
