@@ -6,8 +6,10 @@ to the arrival, at the measuring peer, of the Modes message that holds its flags
 at the windows message's publish time (``source_t_ns``) into the featurizer's part
 (raw -> windows published) and the inference's (windows published -> flags arrived: the
 queue, the micro-batch wait, the model, the publish). All four processes share one
-clock (one host). The measuring peer subscribes to the raw stream to learn each chunk's
-publish time, which costs it a copy of every chunk (reported as ``raw_mb_per_s``).
+clock (one host). Each window carries its raw chunk's publish time through the
+featurizer and inference (``Modes.raw_t_ns``), so the measuring peer does not subscribe to
+raw (it used to, at the cost of a copy of every chunk: 258 MB/s, a share of a core the
+services needed).
 """
 
 from __future__ import annotations
@@ -162,27 +164,20 @@ def bench_pipeline(
     cmds = commands(ep, seconds, thin, sample_rate_hz, chunk, inference)
     procs = {name: subprocess.Popen(cmd, stdout=subprocess.DEVNULL) for name, cmd in cmds.items()}
     lock = threading.Lock()
-    raw_t: dict[tuple[str, int], int] = {}
     lat_total: list[np.ndarray] = []
     lat_inf: list[np.ndarray] = []
-    seen: dict = {"status": {}, "stop": None, "raw_bytes": 0, "windows": 0, "first": None}
+    seen: dict = {"status": {}, "stop": None, "windows": 0, "first": None}
 
     def on(key: str, payload: bytes) -> None:
         arrived = time.time_ns()
         _, name = keys.name_of(key)
-        if name == keys.RAW:
-            # the header alone: the samples are not needed here
-            msg = m.decode(payload).msg
-            with lock:
-                raw_t[(msg.run_id, msg.seq)] = msg.t_ns
-                seen["raw_bytes"] += len(payload)
-            return
         msg = m.decode(payload).msg
         with lock:
             if name == keys.MODES:
-                t_raw = [raw_t.get((msg.run_id, s)) for s in msg.raw_seq]
-                ok = [i for i, t in enumerate(t_raw) if t is not None]
-                lat_total.append(np.array([arrived - t_raw[i] for i in ok], np.int64))
+                # each window's raw chunk publish time travels with it (raw_t_ns): this
+                # peer need not take a copy of the raw stream
+                t_raw = np.asarray(msg.raw_t_ns, np.int64)
+                lat_total.append(arrived - t_raw[t_raw > 0])
                 lat_inf.append(arrived - np.asarray(msg.source_t_ns, np.int64))
                 seen["windows"] += msg.n_windows
                 seen["last"] = time.perf_counter()
@@ -195,7 +190,7 @@ def bench_pipeline(
 
     try:
         with Session(TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"])) as session:
-            for name in (keys.RAW, keys.MODES, keys.RUN_STOP, "status/*"):
+            for name in (keys.MODES, keys.RUN_STOP, "status/*"):
                 session.subscribe(keys.key(keys.DEFAULT_INSTRUMENT, name), on)
             deadline = time.monotonic() + 120
             while len(seen["status"]) < 3 and time.monotonic() < deadline:
@@ -299,9 +294,6 @@ def bench_pipeline(
             f.get("generate_us", 0) / 1e3 / max(f.get("raw_published", 1), 1), 3
         ),
         "chunk_ms_of_signal": round(chunk / sample_rate_hz * 1e3, 3),
-        "raw_mb_per_s_copied_by_the_measuring_peer": round(seen["raw_bytes"] / run_s / 1e6, 1)
-        if run_s
-        else 0,
         "resident_memory": memory,
         "targets": {
             "fpga_ratio_to_its_rate": 1.0,

@@ -124,6 +124,7 @@ class Window:
     t_ns: int  # publish time of its windows message
     raw_seq: int
     received_ns: int
+    raw_t_ns: int = 0  # publish time of that raw chunk (0: unknown)
     reset: str | None = None  # "gap": the debouncers restart at this window
 
 
@@ -375,6 +376,7 @@ class InferenceNode:
                 msg.t_ns,
                 msg.source_seq,
                 now_ns,
+                msg.source_t_ns,
             )
             if (i == 0 and (gap or restarted)) or self._samples_missing(self._last_in, win):
                 win.reset = "gap"
@@ -540,6 +542,7 @@ class InferenceNode:
             source_seq=[w.seq for w in wins],
             source_t_ns=[w.t_ns for w in wins],
             raw_seq=[w.raw_seq for w in wins],
+            raw_t_ns=[w.raw_t_ns for w in wins],
             mode2=self._mode_flags(2, batch),
             mode3=self._mode_flags(3, batch),
             forecast_nrmse=nrmse,

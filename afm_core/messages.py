@@ -273,6 +273,9 @@ class PeriodScalars(BinaryMessage):
     }
 
     source_seq: Annotated[int, _f("seq of the raw chunk these periods completed in", ge=0)]
+    source_t_ns: Annotated[
+        int, _f("Publish time of that raw chunk, ns since the Unix epoch (0: unknown)", ge=0)
+    ] = 0
     n_periods: Annotated[int, _f("Periods in this message", ge=0)]
     sample_rate_hz: Annotated[float, _f("Sample rate of the source, Hz", gt=0)]
     harmonic_orders: Annotated[list[int], _f("Orders of harmonics_nm's columns")]
@@ -303,6 +306,9 @@ class PeriodWindows(BinaryMessage):
     }
 
     source_seq: Annotated[int, _f("seq of the raw chunk these periods completed in", ge=0)]
+    source_t_ns: Annotated[
+        int, _f("Publish time of that raw chunk, ns since the Unix epoch (0: unknown)", ge=0)
+    ] = 0
     n_windows: Annotated[int, _f("Windows in this message", ge=0)]
     points_per_period: Annotated[int, _f("Points per window", gt=0)]
     thin: Annotated[int, _f("One window every `thin` periods (period_index % thin == 0)", ge=1)]
@@ -387,6 +393,13 @@ class Modes(Message):
     source_seq: Annotated[list[int], _f("seq of the windows message each window came in")]
     source_t_ns: Annotated[list[int], _f("Publish time of that windows message, ns")]
     raw_seq: Annotated[list[int], _f("seq of the raw chunk each window's period completed in")]
+    raw_t_ns: Annotated[
+        list[int],
+        _f(
+            "Publish time of that raw chunk, ns (0: unknown): raw -> modes latency without "
+            "subscribing to raw"
+        ),
+    ] = []
     mode2: Annotated[ModeFlags, _f("Mode 2 (the 6:1 internal resonance)")]
     mode3: Annotated[ModeFlags, _f("Mode 3 (the 17:1 internal resonance)")]
     forecast_nrmse: Annotated[

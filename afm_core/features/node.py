@@ -296,6 +296,7 @@ class FeaturizerNode:
             seq=seq,
             t_ns=t_ns,
             source_seq=chunk.seq,
+            source_t_ns=chunk.t_ns,
         )
 
     @property
