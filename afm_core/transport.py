@@ -18,10 +18,13 @@ half the 512 KiB chunks fell back to TCP (the pool was still held by chunks in f
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
+import struct
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import zenoh
@@ -229,6 +232,85 @@ class Session:
                 raise QueryError(reply.err.payload.to_bytes().decode(errors="replace"))
         return out
 
+    def links(self) -> dict[str, str]:
+        """This session's links now: ``src->dst`` -> the peer's zid."""
+        return {f"{link.src}->{link.dst}": str(link.zid) for link in self._z.info.links()}
+
+    def unread(self) -> dict[str, tuple[int, bool]] | None:
+        """Per link of this session (``src->dst``): (bytes sent on it that the far end has
+        not read yet, whether the far end could be seen). The bytes are this socket's send
+        queue plus, where the far end is a socket on this host, its receive queue; where
+        it is not (another host, a link that is not TCP) only what has not reached the
+        peer's kernel is known. A link to a peer that takes shared memory is never seen
+        to the end: what it read may still hold buffers of this process it has not
+        opened (they are invalidated when this session goes). None where the kernel's
+        TCP table cannot be read (not Linux).
+
+        Zenoh has no acknowledgement and no flush for a publication: this is the only
+        sign that a subscriber's session has taken what was put."""
+        try:
+            table = _tcp_table()
+        except OSError:
+            return None
+        shm = {str(t.zid) for t in self._z.info.transports() if t.is_shm}
+        out = {}
+        for link in self._z.info.links():
+            src, dst = _sockaddr(str(link.src)), _sockaddr(str(link.dst))
+            mine = table.get((src, dst), (0, 0)) if src and dst else (0, 0)
+            theirs = table.get((dst, src)) if src and dst else None
+            out[f"{link.src}->{link.dst}"] = (
+                mine[0] + (theirs[1] if theirs else 0),
+                theirs is not None and str(link.zid) not in shm,
+            )
+        return out
+
+    def drain(
+        self,
+        timeout: float,
+        quiet: float = 0.2,
+        interval: float = 0.01,
+        since: dict[str, str] | None = None,
+    ) -> Drain | None:
+        """Wait (up to ``timeout`` s) until the far ends of this session's links have read
+        everything sent on them, and nothing more came for ``quiet`` s (Zenoh's own queue
+        empties into the sockets meanwhile). Call it after the last put and before
+        ``close()``: closing with data in flight loses it at the subscriber (its unread
+        bytes go with the reset of the closed link, and shared-memory buffers with the
+        session that owned them). ``since``: the links (``links()``) there were when the
+        puts began; a peer whose link among them is gone by the end is counted lost, as
+        is a peer left with no link at all (Zenoh drops the link of a put blocked for
+        5 s, and puts after that can still see a match and go nowhere). None where it
+        cannot be seen (``unread``)."""
+        deadline = time.monotonic() + timeout
+        calm_since: float | None = None
+        last: dict[str, tuple[int, bool]] = {}
+        lost = 0
+        while True:
+            now_unread = self.unread()
+            if now_unread is None:
+                return None
+            # a link that closed while it still held data took that data with it
+            lost += sum(n for name, (n, _) in last.items() if name not in now_unread)
+            last = now_unread
+            pending = sum(n for n, _ in last.values())
+            now = time.monotonic()
+            if pending:
+                calm_since = None
+            elif calm_since is None:
+                calm_since = now
+            calm = calm_since is not None and now - calm_since >= quiet
+            if calm or now >= deadline:
+                linked = {str(link.zid) for link in self._z.info.links()}
+                cut = {zid for name, zid in (since or {}).items() if name not in last}
+                cut |= {str(t.zid) for t in self._z.info.transports()} - linked
+                return Drain(
+                    drained=calm and not lost and not cut,
+                    unread_bytes=pending + lost,
+                    unseen_links=sum(not seen for _, seen in last.values()),
+                    peers_lost=len(cut),
+                )
+            time.sleep(interval)
+
     def close(self) -> None:
         for obj in reversed(self._declared):
             try:
@@ -241,3 +323,71 @@ class Session:
 
 class QueryError(RuntimeError):
     """A queryable answered with an error."""
+
+
+@dataclass(frozen=True)
+class Drain:
+    """What ``Session.drain`` saw last."""
+
+    #: every link's far end read everything, the links stayed quiet, and none closed
+    drained: bool
+    #: sent and not read by the far ends when the wait ended (a link that closed with data
+    #: still in it counted too)
+    unread_bytes: int
+    #: links whose far end this host cannot see (another host: delivery known up to the
+    #: peer's kernel) or that carry shared memory (known up to the peer's socket)
+    unseen_links: int
+    #: peers whose link of ``since`` closed, or left with no link: what those links held
+    #: is lost, and not in ``unread_bytes``
+    peers_lost: int = 0
+
+
+def _plain(ip: ipaddress.IPv4Address | ipaddress.IPv6Address):
+    """An IPv4-mapped IPv6 address (a dual-stack socket's view) as the IPv4 one."""
+    return getattr(ip, "ipv4_mapped", None) or ip
+
+
+def _sockaddr(locator: str):
+    """(address, port) of a TCP-based Zenoh locator ("tcp/127.0.0.1:7447",
+    "tls/[::1]:7447?..."); None for anything else."""
+    proto, _, addr = locator.partition("/")
+    if proto not in ("tcp", "tls", "ws"):
+        return None
+    host, _, port = addr.split("?")[0].split("#")[0].rpartition(":")
+    try:
+        return _plain(ipaddress.ip_address(host.strip("[]"))), int(port)
+    except ValueError:
+        return None
+
+
+def _proc_addr(text: str):
+    """/proc/net/tcp's "0100007F:1D27": each 32-bit word of the address in host order."""
+    hexip, hexport = text.split(":")
+    raw = bytes.fromhex(hexip)
+    words = (int.from_bytes(raw[i : i + 4], "big") for i in range(0, len(raw), 4))
+    packed = b"".join(struct.pack("=I", w) for w in words)
+    return _plain(ipaddress.ip_address(packed)), int(hexport, 16)
+
+
+def _tcp_table() -> dict[tuple, tuple[int, int]]:
+    """(local, remote) -> (send queue, receive queue) of every established TCP socket of
+    this host's network namespace. OSError where there is no /proc/net/tcp."""
+    table = {}
+    found = False
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            f = open(name)  # noqa: SIM115 (closed just below)
+        except FileNotFoundError:
+            continue
+        found = True
+        with f:
+            next(f)  # the header
+            for line in f:
+                p = line.split()
+                if p[3] != "01":  # TCP_ESTABLISHED
+                    continue
+                tx, rx = (int(x, 16) for x in p[4].split(":"))
+                table[(_proc_addr(p[1]), _proc_addr(p[2]))] = (tx, rx)
+    if not found:
+        raise OSError("no /proc/net/tcp")
+    return table

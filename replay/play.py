@@ -11,6 +11,31 @@ are unchanged: a message's own ``instrument`` field still names the instrument t
 recorded it, which is the honest provenance; consumers tell live from replay by the key.
 With ``--loop`` the file plays again and again; sequence numbers then restart each pass
 (a consumer sees what it sees at a new run).
+
+Nothing is lost silently. Before the first message the replay waits (``--wait-s``) for
+every key to have a subscriber; a message put on a key that has none is counted
+``unmatched``, not ``published`` (Zenoh drops it: it goes to nobody). After the last
+message the session is drained before it closes (``--drain-s``): it stays open until the
+subscribers' sessions have read everything sent to them. Closing with messages in flight
+lost them at a subscriber slower than the replay (measured, 1183 messages at rate max to
+one taking 5 ms a message: 593 arrived with shared memory, 815-942 without): the closed
+link's reset takes the bytes the subscriber had not read yet, and shared-memory buffers
+go with the process that owned them. The summary says whether the drain finished
+(``drained``), what it left unread (``undrained_bytes``) and over how many links delivery
+could not be followed to the subscriber's session (``unseen_links``: peers on other
+hosts, taken as far as their kernel; links carrying shared memory). Zenoh itself
+acknowledges nothing: the drain watches the links' socket queues (``Session.drain``).
+``peers_lost`` counts peers whose link closed while the replay ran: a subscriber that
+stalls for 5 s has its link closed by Zenoh, with what it held, and later puts can still
+see a match and go nowhere (measured: to a subscriber that never read, all 1201 counted
+published and the socket queues alone looked drained); ``drained`` is then false.
+
+Replay does not use shared memory unless ``--shm-mib`` asks for it: its buffers are
+invalidated when the replay exits, and a subscriber may hold references it has read off
+the link but not yet opened (it is blocked handing earlier messages to a slow consumer),
+which no drain can see (49 of 1201 were lost that way under load). Without it the replay
+at rate max was no slower here (9.3 MB: 0.05-0.08 s against 0.16-0.23 s with shared
+memory; 282 MB: about 0.4 s either way).
 """
 
 from __future__ import annotations
@@ -47,12 +72,16 @@ def play(
     instrument: str | None = None,
     stopper: Stopper | None = None,
     wait_s: float = 3.0,
+    links: dict[str, str] | None = None,
     sleep=time.sleep,
     clock=time.monotonic,
 ) -> Counter[str]:
     """Publish every message of ``path`` (``topics``: fnmatch patterns on the key name
     after the instrument, e.g. ``raw``, ``status/*``). ``rate`` 0 = as fast as possible.
-    Waits up to ``wait_s`` for every key to have a subscriber before the first message."""
+    Waits up to ``wait_s`` for every key to have a subscriber before the first message.
+    Counts ``published`` (put while the key had a subscriber) and ``unmatched`` (put while
+    it had none: delivered to nobody). ``links`` gets the session's links once the wait is
+    over (for ``Session.drain``)."""
     patterns = [f"{keys.PREFIX}/*/{t}" for t in topics] if topics else None
     pubs = {}
     for topic in mcap_io.topics_of(path, patterns):
@@ -66,6 +95,8 @@ def play(
         sleep(0.01)
     counts: Counter[str] = Counter()
     counts["unmatched_keys_at_start"] = sum(not p.matched for p in pubs.values())
+    if links is not None:
+        links.update(session.links())
     while True:
         t0_wall, t0_log = clock(), None
         for rec in mcap_io.read_messages(path, patterns):
@@ -82,9 +113,15 @@ def play(
                 delay = t0_wall + (rec.log_time - t0_log) / 1e9 / rate - clock()
                 if delay > 0:
                     sleep(delay)
-            pubs[key].put(rec.data)
-            counts["published"] += 1
-            counts["published_bytes"] += len(rec.data)
+            pub = pubs[key]
+            # read before the put: a put on a key nobody subscribes to goes nowhere
+            matched = pub.matched
+            pub.put(rec.data)
+            if matched:
+                counts["published"] += 1
+                counts["published_bytes"] += len(rec.data)
+            else:
+                counts["unmatched"] += 1
         counts["passes"] += 1
         if not loop or (stopper is not None and stopper.stopped):
             return counts
@@ -121,6 +158,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="wait up to this long for subscribers before the first message (default: 3)",
     )
     p.add_argument(
+        "--drain-s",
+        type=float,
+        default=30.0,
+        help="after the last message, wait up to this long for the subscribers to take "
+        "everything in before closing (default: 30)",
+    )
+    p.add_argument(
         "--topics",
         nargs="+",
         metavar="NAME",
@@ -132,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="instrument of the republished keys (default: '<original>-replay')",
     )
     add_transport_args(p)
+    # shared memory would die with the replay while a subscriber may still hold references
+    # to it (see the module's doc): off unless asked for
+    p.set_defaults(shm_mib=0)
     return p
 
 
@@ -142,7 +189,7 @@ def cli(argv: list[str] | None = None) -> int:
         argv,
         lambda a: a.as_instrument and keys.check_instrument(a.as_instrument),
         lambda a, _, transport: main(
-            a.file, transport, a.rate, a.loop, a.topics, a.as_instrument, a.wait_s
+            a.file, transport, a.rate, a.loop, a.topics, a.as_instrument, a.wait_s, a.drain_s
         ),
     )
 
@@ -155,16 +202,51 @@ def main(
     topics: list[str] | None = None,
     instrument: str | None = None,
     wait_s: float = 3.0,
+    drain_s: float = 30.0,
 ) -> int:
     stopper = Stopper()
     t = time.perf_counter()
     try:
         with Session(transport) as session:
-            counts = play(path, session, rate, loop, topics, instrument, stopper, wait_s)
+            links: dict[str, str] = {}
+            try:
+                counts = play(path, session, rate, loop, topics, instrument, stopper, wait_s, links)
+            finally:  # what went out before an error is delivered all the same
+                log.info("draining before closing (up to %.1f s)", drain_s)
+                drain = session.drain(drain_s, since=links)
     except (mcap_io.McapError, OSError) as exc:
         print(f"replay: error: {exc}", file=sys.stderr)
         return 1
-    print(json.dumps({**counts, "seconds": round(time.perf_counter() - t, 3)}), flush=True)
+    summary = {
+        "unmatched_keys_at_start": counts["unmatched_keys_at_start"],
+        "published": counts["published"],
+        "published_bytes": counts["published_bytes"],
+        "unmatched": counts["unmatched"],
+        **counts,
+        # true: the subscribers' sessions read everything published, on links that
+        # stayed up; None: this host cannot tell (no /proc/net/tcp)
+        "drained": drain.drained if drain else None,
+        "undrained_bytes": drain.unread_bytes if drain else None,
+        "unseen_links": drain.unseen_links if drain else None,
+        # peers whose link closed while the replay ran: what it held is lost, uncounted
+        "peers_lost": drain.peers_lost if drain else None,
+        "seconds": round(time.perf_counter() - t, 3),
+    }
+    if counts["unmatched"]:
+        log.warning("%d messages found no subscriber (unmatched)", counts["unmatched"])
+    if drain and drain.unread_bytes:
+        log.warning(
+            "subscribers had not taken %d bytes after %.1f s of draining: lost at close",
+            drain.unread_bytes,
+            drain_s,
+        )
+    if drain and drain.peers_lost:
+        log.warning(
+            "the links to %d peers closed while replaying (a peer left, or a subscriber "
+            "stalled for 5 s): what they held is lost",
+            drain.peers_lost,
+        )
+    print(json.dumps(summary), flush=True)
     return 0
 
 

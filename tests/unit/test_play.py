@@ -21,17 +21,19 @@ class FakeClock:
 
 
 class FakeSession:
-    """Records (clock time, key, payload) of every put."""
+    """Records (clock time, key, payload) of every put; keys in ``nobody`` never have a
+    subscriber."""
 
-    def __init__(self, clock: FakeClock) -> None:
+    def __init__(self, clock: FakeClock, nobody: frozenset[str] = frozenset()) -> None:
         self.clock = clock
         self.puts: list[tuple[float, str, bytes]] = []
+        self.nobody = nobody
 
     def publisher(self, key: str):
         session = self
 
         class Pub:
-            matched = True
+            matched = key not in session.nobody
 
             def put(self, payload) -> None:
                 session.puts.append((session.clock(), key, payload))
@@ -96,6 +98,22 @@ def test_loop_plays_again_until_stopped(recording) -> None:
     counts = play(str(path), session, rate=0, loop=True, stopper=stop, clock=clock)
     assert counts["passes"] == 2 and counts["published"] == 2 * len(sent) + 3
     assert [p for _, _, p in session.puts[len(sent) : 2 * len(sent)]] == [p for _, p, _ in sent]
+
+
+def test_puts_on_a_key_nobody_subscribes_to_are_counted_unmatched_not_published(
+    recording,
+) -> None:
+    path, sent = recording
+    clock = FakeClock()
+    session = FakeSession(clock, nobody=frozenset({"afm/sim0-replay/status/x"}))
+    counts = play(str(path), session, rate=0, wait_s=2.0, sleep=clock.sleep, clock=clock)
+    assert clock.t == pytest.approx(102.0)  # waited the whole wait_s for the status key
+    n_status = sum(t == STATUS for t, _, _ in sent)
+    assert counts["unmatched_keys_at_start"] == 1
+    assert counts["unmatched"] == n_status
+    assert counts["published"] == len(sent) - n_status
+    assert counts["published_bytes"] == sum(len(p) for t, p, _ in sent if t == RAW)
+    assert len(session.puts) == len(sent)  # still put: counted, not skipped
 
 
 def test_replay_key_rewrites_only_the_instrument() -> None:
