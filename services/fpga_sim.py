@@ -59,7 +59,7 @@ class FpgaSimSettings(BaseModel):
             "sample clock than this drops the chunks it missed (an overrun, counted)",
             ge=1,
         ),
-    ] = 8
+    ] = 32
     wait_for: Annotated[
         list[str],
         Field(

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 import time
@@ -114,9 +115,12 @@ def main(
     transport: TransportConfig,
     slow_ms: float = 0.0,
     threads: int = 1,
+    nice: int = 0,
 ) -> int:
     stopper = Stopper()
     torch.set_num_threads(threads)
+    if nice:
+        os.nice(nice)
     try:
         node = InferenceNode(config, on_reject=RejectLog(log, "windows"))
     except (OSError, ValueError, RuntimeError) as exc:
@@ -201,6 +205,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="fault injection: sleep this long per batch (overload tests)",
     )
     p.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=10,
+        help="scheduling niceness added at start: analysis yields the cores to acquisition "
+        "(fpga_sim, featurizer), which cannot wait (default: %(default)s; 0: none)",
+    )
     add_transport_args(p)
     return p
 
@@ -229,7 +240,9 @@ def cli(argv: list[str] | None = None) -> int:
         build_parser(),
         argv,
         config_from_args,
-        lambda a, config, transport: main(config, a.instrument, transport, a.slow_ms, a.threads),
+        lambda a, config, transport: main(
+            config, a.instrument, transport, a.slow_ms, a.threads, a.nice
+        ),
     )
 
 
