@@ -32,6 +32,8 @@ BACKOFF_S = (1.0, 2.0, 5.0, 10.0)
 #: a child's exit status that says its configuration is wrong (argparse's, and the
 #: services' own for a refused configuration): it is not restarted
 EXIT_CONFIG = 2
+#: --duration gives up this long after it would have ended if the run never starts
+STARTUP_LIMIT_S = 120.0
 
 
 @dataclass
@@ -191,6 +193,12 @@ class StatusLine:
         with self.lock:
             self.latest[st.service] = st
 
+    def running(self) -> bool:
+        """Whether fpga_sim has said its run is under way."""
+        with self.lock:
+            f = self.latest.get("fpga_sim")
+        return f is not None and f.state == "running"
+
     def line(self, kids: list[Child]) -> str:
         with self.lock:
             f = self.latest.get("fpga_sim")
@@ -235,11 +243,17 @@ def main(args: argparse.Namespace) -> int:
     status = StatusLine()
     failed: list[Child] = []
     t0 = time.monotonic()
+    running_since: float | None = None  # --duration counts from the run's start
     with Session(own_transport(args)) as session:
         session.subscribe(keys.key(args.instrument, "status/*"), status.on_status)
         while not stopper.stopped:
             now = time.monotonic()
-            if args.duration and now - t0 >= args.duration:
+            if running_since is None and status.running():
+                running_since = now
+            since = running_since if running_since is not None else now
+            if args.duration and (
+                now - since >= args.duration or now - t0 >= args.duration + STARTUP_LIMIT_S
+            ):
                 break
             for k in kids:
                 k.poll(now, args.max_restarts, args.restart_window)
@@ -295,7 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration",
         type=float,
         default=0.0,
-        help="stop after this many seconds (default: run until Ctrl-C)",
+        help="stop after this many seconds of the run (counted from fpga_sim's start, "
+        "which waits for its consumers; default: run until Ctrl-C)",
     )
     p.add_argument(
         "--secure",

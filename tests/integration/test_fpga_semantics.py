@@ -7,6 +7,8 @@ import json
 import sys
 import time
 
+import pytest
+
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.transport import Session, TransportConfig, free_endpoint
@@ -21,14 +23,37 @@ FPGA += ["--sample-rate", str(FS), "--chunk", "65536", "--start-hz", "165000"]
 FPGA += ["--stop-hz", "167000", "--step-hz", "1000", "--dwell", "0.02"]
 
 
-def test_a_stalled_subscriber_does_not_slow_the_sample_clock() -> None:
+class Reader:
+    """A full subscriber of raw that checks every chunk it takes: intact (its checksum
+    matches), and its seq after the one before (a gap is loss, never a reordering)."""
+
+    def __init__(self, ep: str, shm_mib: int) -> None:
+        cfg = TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"], shm_pool_mib=shm_mib)
+        self.session = Session(cfg)
+        self.taken, self.corrupt, self.backwards, self._last = 0, 0, 0, -1
+        self.session.subscribe(keys.key("sim0", keys.RAW), self._on)
+
+    def _on(self, key: str, payload: bytes) -> None:
+        self.taken += 1
+        if not m.intact(payload):
+            self.corrupt += 1
+            return
+        seq = m.decode(payload).msg.seq
+        self.backwards += seq <= self._last
+        self._last = seq
+
+
+@pytest.mark.parametrize("shm_mib", [256, 0], ids=["shared-memory", "tcp"])
+def test_a_stalled_subscriber_does_not_slow_the_sample_clock(shm_mib: int) -> None:
     """A peer subscribes to raw and never reads: its channel fills and its link backs up.
-    fpga_sim's clock goes on at its rate, with no overrun; the stalled peer has lost
-    chunks (it sees the seq gaps), the source none."""
+    fpga_sim's clock goes on at its rate; the stalled peer loses chunks (it sees the seq
+    gaps); two full readers beside it get every chunk intact and in order."""
     ep = free_endpoint()
-    fpga = spawn([*FPGA, "-l", ep], stdout=None)
-    stalled = Session(TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"]))
+    fpga = spawn([*FPGA, "-l", ep, "--shm-mib", str(shm_mib)], stdout=None)
+    cfg = TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"], shm_pool_mib=shm_mib)
+    stalled = Session(cfg)
     inbox = stalled.inbox(keys.key("sim0", keys.RAW), maxsize=2)  # never read
+    readers = [Reader(ep, shm_mib) for _ in range(2)]
     tap = Tap(ep, name="status/fpga_sim")
     try:
         assert tap.wait_for(lambda t: t.status("fpga_sim").get("uptime_s", 0) > 0, 60), (
@@ -46,15 +71,20 @@ def test_a_stalled_subscriber_does_not_slow_the_sample_clock() -> None:
         assert published >= 0.9 * FS * 2.0, (published, c)
         assert lost <= 0.05 * published, c
         assert c["raw_published"] > inbox.received + 10  # the stalled peer lost chunks
+        for r in readers:
+            assert r.corrupt == 0 and r.backwards == 0, vars(r)
+            assert r.taken >= 0.9 * c["raw_published"], (r.taken, c["raw_published"])
     finally:
         tap.close()
         stalled.close()
+        for r in readers:
+            r.session.close()
         assert stop(fpga) == 0
 
 
 def test_a_recorder_that_joins_a_run_under_way_records_its_start(tmp_path) -> None:
     """The run started before the recorder existed; fpga_sim's state carries its RunStart,
-    so the recording still opens with it (once), and its metadata record is written."""
+    so the recording still has it, once."""
     from replay import mcap_io
 
     ep = free_endpoint()

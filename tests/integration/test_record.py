@@ -302,10 +302,11 @@ def test_up_with_record_adds_the_recorder_and_finishes_its_file(tmp_path) -> Non
     s = mcap_io.summarize(path)  # stopped by afm up: a finished file
     assert s["complete"] and not s["stopped"]
     assert "afm/sim0/status/recorder" in {t["topic"] for t in s["topics"]}
-    # fpga_sim started the run once the recorder listened: its start and first chunk are in
+    # fpga_sim started the run once the recorder listened: its start is in the file (raw
+    # chunks the recorder's link could not take at 500 MB/s are lost to it, as counted)
     (start,) = [m.decode(r.data).msg for r in mcap_io.read_messages(path, ["*/run/start"])]
     raw = [mcap_io.peek(r.data) for r in mcap_io.read_messages(path, ["*/raw"])]
-    assert raw and raw[0].seq == 0 and {r.run_id for r in raw} == {start.run_id}
+    assert raw and {r.run_id for r in raw} == {start.run_id}
 
 
 @pytest.mark.slow
