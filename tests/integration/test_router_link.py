@@ -27,8 +27,9 @@ from tests import helpers
 from tests.helpers import poll
 
 PY = sys.executable
-#: a slow, paced stream (25 MS/s, 380 chunks/s): two shared cores keep up with it, so a
-#: gap can only come from the fault, not from back-pressure
+#: a slow, paced stream (25 MS/s, 380 chunks/s) that two shared cores keep up with; raw
+#: never blocks the source, so a link that cannot take a chunk in time (rare here) loses
+#: it, counted: the tests count a fault's gaps from the count before it
 STREAM = [
     "--pace",
     "realtime",
@@ -164,7 +165,12 @@ def test_clients_through_router_survive_a_router_restart() -> None:
             watcher.statuses["router"]
         )
         assert flowing(watcher, 60), "no windows through the router"
-        assert watcher.counter("featurizer", "gaps") == 0
+        # raw never blocks the source: a chunk a link could not take in time is already a
+        # counted gap; the fault's own are counted from here
+        g0, l0 = (
+            watcher.counter("featurizer", "gaps"),
+            watcher.counter("featurizer", "samples_lost"),
+        )
 
         # the link cut: the router dies (SIGKILL: no goodbye) and is away for 5 s
         procs["router"].kill()
@@ -176,9 +182,9 @@ def test_clients_through_router_survive_a_router_restart() -> None:
         # every client reconnects by itself; the featurizer counts the hole in the stream
         assert watcher.wait_for(lambda s: s.count["status/router"] > 0, 30)
         assert watcher.wait_for(
-            lambda s: s.statuses["featurizer"].counters.get("gaps", 0) >= 1, 60
+            lambda s: s.statuses["featurizer"].counters.get("gaps", 0) >= g0 + 1, 60
         ), errors(procs)
-        assert watcher.counter("featurizer", "samples_lost") > 0
+        assert watcher.counter("featurizer", "samples_lost") > l0
         assert watcher.wait_for(lambda s: s.count[keys.WINDOWS] > during + 50, 60)
         for name in ("fpga_sim", "featurizer"):
             assert procs[name].poll() is None, (name, errors(procs))
@@ -288,7 +294,12 @@ def test_featurizer_link_down_5_s_reconnects_and_counts_the_lost_windows() -> No
             errors(procs)
         )
         assert flowing(watcher, 60), "no windows through the relay"
-        assert watcher.counter("featurizer", "gaps") == 0
+        # a chunk the link could not take in time is already a counted gap (raw never
+        # blocks the source): the fault's own are counted from here
+        before = {
+            name: watcher.counter("featurizer", name)
+            for name in ("gaps", "samples_lost", "periods_lost", "windows_lost")
+        }
 
         # the link down for 5 s: the featurizer's connection reset, reconnects refused
         relay.down()
@@ -296,11 +307,14 @@ def test_featurizer_link_down_5_s_reconnects_and_counts_the_lost_windows() -> No
         during = watcher.windows()
         relay.up()
         assert watcher.wait_for(
-            lambda s: s.statuses["featurizer"].counters.get("gaps", 0) >= 1, 60
+            lambda s: s.statuses["featurizer"].counters.get("gaps", 0) >= before["gaps"] + 1, 60
         ), errors(procs)
         assert relay.accepted >= 2, "the featurizer did not reconnect"
         for name in ("samples_lost", "periods_lost", "windows_lost"):
-            assert watcher.counter("featurizer", name) > 0, (name, watcher.statuses["featurizer"])
+            assert watcher.counter("featurizer", name) > before[name], (
+                name,
+                watcher.statuses["featurizer"],
+            )
         assert watcher.wait_for(lambda s: s.count[keys.WINDOWS] > during + 50, 60)
 
         # a stalled link for 5 s (nothing moves, nothing is reset): it resumes by itself,
