@@ -26,7 +26,8 @@ resets the debouncers (a mode that was active is cleared, cause ``run_change`` o
 more than its own length), or samples
 missing between two windows (the featurizer restarted after lost raw chunks: the start
 samples no longer match the period count at the drive frequency). A windows message
-of seq 0 within a run is a restarted featurizer: counted (``upstream_restarts``, with
+whose seq steps back within a run (to 0, or past it when its first messages found no
+subscriber yet) is a restarted featurizer: counted (``upstream_restarts``, with
 the outage in raw samples), then the same reset as a gap.
 """
 
@@ -352,8 +353,13 @@ class InferenceNode:
             out += self._run_change(msg.run_id, now_ns)
             if msg.seq > 0:  # a run under way: this node started (or restarted) mid-run
                 self.counters["messages_before_join"] += msg.seq
-        restarted = msg.seq == 0 and self._last_msg_seq is not None
-        if restarted:  # the featurizer restarted within the run: seq and periods from 0
+        # the featurizer restarted within the run: seq and periods from 0. Its first
+        # messages can go before it has learnt of this subscriber (declarations travel on
+        # their own, and the raw stream no longer waits for it), so the first seen may be
+        # past 0: any step back of seq is the restart
+        last_seq = self._last_msg_seq
+        restarted = last_seq is not None and (msg.seq == 0 or msg.seq < last_seq)
+        if restarted:
             self._upstream_restart(float(a["start_sample"][0]))
         last = self._last_in
         if np.any(np.diff(index) <= 0) or (last is not None and index[0] <= last.period_index):

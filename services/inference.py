@@ -208,9 +208,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--nice",
         type=int,
-        default=10,
-        help="scheduling niceness added at start: analysis yields the cores to acquisition "
-        "(fpga_sim, featurizer), which cannot wait (default: %(default)s; 0: none)",
+        default=0,
+        help="scheduling niceness added at start, so that analysis yields the cores to "
+        "acquisition (fpga_sim, featurizer), which cannot wait (default: %(default)s; 10 "
+        "starved inference on two loaded cores: it could not stop within 15 s)",
     )
     add_transport_args(p)
     return p
