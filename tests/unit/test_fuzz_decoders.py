@@ -1144,7 +1144,15 @@ def test_recorder_records_every_payload_byte_identical(items) -> None:
         records = [r for path in rec.recording.paths for r in mcap_io.read_messages(path)]
     # a binary frame whose checksum fails is not a message: counted, never written
     corrupt = [p[:4] == m.MAGIC and not m.intact(p) for _, p in items]
-    kept = [(i, t, p) for i, (t, p) in enumerate(items) if not corrupt[i]]
+    # and a run's RunStart is recorded once (live, or learnt from the state on joining)
+    started, dup = set(), [False] * len(items)
+    for i, (_, p) in enumerate(items):
+        info = None if corrupt[i] else mcap_io.peek(p)
+        if info is not None and info.schema == "afm.RunStart":
+            dup[i] = info.run_id in started
+            started.add(info.run_id)
+    assert c.get("run_start_duplicates", 0) == sum(dup)
+    kept = [(i, t, p) for i, (t, p) in enumerate(items) if not corrupt[i] and not dup[i]]
     peeks = [mcap_io.peek(p) for _, _, p in kept]
     assert c["corrupt"] == sum(corrupt)
     assert c["written"] == len(kept) and c["raw_skipped"] == 0 and c["pending"] == 0
