@@ -25,7 +25,14 @@ from pydantic import BaseModel, ConfigDict, Field
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.config import ConfigError
-from afm_core.sim.fpga import AdcConfig, FpgaEmulator, SweepTable, build_table, plan_omegas
+from afm_core.sim.fpga import (
+    AdcConfig,
+    FpgaEmulator,
+    SweepTable,
+    build_table,
+    check_plan,
+    plan_omegas,
+)
 from afm_core.sim.params import SimParams, preset
 from afm_core.transport import Session, TransportConfig
 from services._runner import (
@@ -203,7 +210,7 @@ class FpgaSim:
         try:
             table = compute_table(settings, quiet=True)
             # what start builds: a dwell of 1e300 s overflows here rather than at start
-            FpgaEmulator(table, settings.adc, settings.sweep, settings.instrument, "")
+            check_plan(table, settings.adc, settings.sweep)
         except (ValueError, OverflowError, MemoryError) as exc:  # steps: inf, or 1e12
             return self._reply(False, f"sweep refused: {exc}")
         if not (np.isfinite(table.table_nm).all() and np.isfinite(table.result.rms_q).all()):

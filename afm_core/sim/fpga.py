@@ -208,6 +208,21 @@ def _synth(clean, pos, noise, noise_offset, lo, hi, out):
     return pos
 
 
+def chunks_per_step(adc: AdcConfig, plan: m.SweepPlan) -> int:
+    """Whole chunks a step dwells (OverflowError for a dwell no clock reaches)."""
+    return max(1, math.ceil(plan.dwell_s * adc.sample_rate_hz / adc.chunk_samples))
+
+
+def check_plan(table: SweepTable, adc: AdcConfig, plan: m.SweepPlan) -> None:
+    """Raise what building an emulator of ``plan`` would (ValueError, OverflowError),
+    without its noise table and step buffers (tens of MB): a sweep command is checked
+    when it is set, and the emulator is built once, when the run starts."""
+    chunks_per_step(adc, plan)
+    f0 = table.result.f0_hz
+    for st in table.steps():
+        cycle(adc.sample_rate_hz / (st.omega * f0))
+
+
 #: (key name, message, payload): what fpga_sim publishes for one chunk
 Frame = tuple[str, m.Message, bytes | bytearray]
 
@@ -234,9 +249,7 @@ class FpgaEmulator:
         self.table, self.adc, self.plan = table, adc, plan
         self.instrument, self.run_id = instrument, run_id
         self._steps = table.steps()
-        self._chunks_per_step = max(
-            1, math.ceil(plan.dwell_s * adc.sample_rate_hz / adc.chunk_samples)
-        )
+        self._chunks_per_step = chunks_per_step(adc, plan)
         params = table.result.params
         if adc.snr_db is None:
             sigma = 0.0
