@@ -25,10 +25,15 @@ resets the debouncers (a mode that was active is cleared, cause ``run_change`` o
 ``max_gap_periods`` between analysed windows (0.3 s by default: the queue dropped far
 more than its own length), or samples
 missing between two windows (the featurizer restarted after lost raw chunks: the start
-samples no longer match the period count at the drive frequency). A windows message
-whose seq steps back within a run (to 0, or past it when its first messages found no
-subscriber yet) is a restarted featurizer: counted (``upstream_restarts``, with
-the outage in raw samples), then the same reset as a gap.
+samples no longer match the period count at the drive frequency).
+
+A message is never configuration. One whose seq or periods step back within a run, or
+jump further ahead than the drive frequency allows since the last accepted one
+(``implausible``), is rejected and moves no high-water mark: one forged message cannot
+freeze the stream. A stream of them that keeps arriving, each after the one before, is a
+restarted featurizer (its seq and periods count from 0 again): after
+:data:`afm_core.streams.RESYNC_AFTER` messages it is taken up (``resyncs``,
+``upstream_restarts``, with the outage in raw samples), then the same reset as a gap.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.model.flags import MODES, FlagSet, window_features
 from afm_core.model.predictor import ModelMismatch, Predictor
+from afm_core.streams import Resync, jump_limit
 
 Output = tuple[str, m.Message, dict[str, np.ndarray]]
 #: the sources that ``both`` combines
@@ -306,6 +312,8 @@ class InferenceNode:
         self._fs_est: float | None = None  # sample rate implied by start samples
         self._last_done: Window | None = None  # last analysed window
         self._last_forecast: tuple[int, np.ndarray] | None = None  # (period it is of, u)
+        self._thin = 1  # of the last accepted windows message
+        self._resync = Resync()
 
     def _reject(self, reason: str, detail: str) -> list[Output]:
         self.counters["rejected"] += 1
@@ -348,27 +356,31 @@ class InferenceNode:
         if np.any(a["drive_frequency_hz"] <= 0):
             return self._reject("bad_frequency", f"drive frequency <= 0 in seq {msg.seq}")
         index = a["period_index"]
+        if np.any(np.diff(index) <= 0):
+            return self._reject("out_of_order", f"periods {index.tolist()} within seq {msg.seq}")
         out: list[Output] = []
         if msg.run_id != self._run:
             out += self._run_change(msg.run_id, now_ns)
             if msg.seq > 0:  # a run under way: this node started (or restarted) mid-run
                 self.counters["messages_before_join"] += msg.seq
-        # the featurizer restarted within the run: seq and periods from 0. Its first
-        # messages can go before it has learnt of this subscriber (declarations travel on
-        # their own, and the raw stream no longer waits for it), so the first seen may be
-        # past 0: any step back of seq is the restart
         last_seq = self._last_msg_seq
-        restarted = last_seq is not None and (msg.seq == 0 or msg.seq < last_seq)
-        if restarted:
+        refused = self._refuse(msg, index, now_ns)
+        restarted = False
+        if refused is not None:
+            # a message that goes back, or jumps further than the drive allows, is not
+            # believed; a stream of them, each after the one before, is a restarted
+            # featurizer (its seq and periods count from 0 again; its first messages can
+            # go before it has learnt of this subscriber, so it may start past 0)
+            if not self._resync.offer(msg.seq, msg.run_id):
+                return self._reject(*refused)
+            restarted = True
+            self.counters["resyncs"] += 1
             self._upstream_restart(float(a["start_sample"][0]))
-        last = self._last_in
-        if np.any(np.diff(index) <= 0) or (last is not None and index[0] <= last.period_index):
-            return self._reject(
-                "out_of_order", f"periods {index.tolist()} after {last and last.period_index}"
-            )
-        gap = not restarted and self._last_msg_seq not in (None, msg.seq - 1)
+        self._resync.clear()
+        gap = not restarted and last_seq not in (None, msg.seq - 1)
         if gap:
             self.counters["gaps_seq"] += 1
+        self._thin = msg.thin
         self._last_msg_seq = msg.seq
         for i in range(msg.n_windows):
             win = Window(
@@ -390,6 +402,31 @@ class InferenceNode:
             self._push(win)
         self.counters["windows_in"] += msg.n_windows
         return out
+
+    def _refuse(
+        self, msg: m.PeriodWindows, index: np.ndarray, now_ns: int
+    ) -> tuple[str, str] | None:
+        """Why this message cannot follow the last accepted one of its run: its seq or
+        periods go back, or jump further ahead than the drive frequency allows in the time
+        since (:func:`afm_core.streams.jump_limit`). (reason, detail), or None."""
+        last, last_seq = self._last_in, self._last_msg_seq
+        if last_seq is not None and msg.seq <= last_seq:
+            return "out_of_order", f"seq {msg.seq} after {last_seq}"
+        if last is None:
+            return None
+        if index[0] <= last.period_index:
+            return "out_of_order", f"periods {index.tolist()} after {last.period_index}"
+        elapsed = now_ns - last.received_ns
+        periods = jump_limit(last.drive_frequency_hz, elapsed)
+        messages = jump_limit(last.drive_frequency_hz / self._thin, elapsed)
+        ahead = int(index[-1]) - last.period_index
+        if ahead > periods or (last_seq is not None and msg.seq - last_seq - 1 > messages):
+            return "implausible", (
+                f"seq {msg.seq}, period {int(index[-1])}: {ahead} periods after "
+                f"{last.period_index} (seq {last_seq}) in {elapsed / 1e9:.3g} s "
+                f"(at most {periods:.3g})"
+            )
+        return None
 
     def _samples_missing(self, prev: Window | None, win: Window) -> bool:
         """Whether samples are missing between two windows: their start samples imply a
@@ -418,10 +455,10 @@ class InferenceNode:
         q.append(win)
 
     def _upstream_restart(self, start_sample: float) -> None:
-        """A windows message of seq 0 within a run: the featurizer restarted (its periods
-        count from 0 again). Counted, with the raw samples between the last window before
-        and the first after (``upstream_outage_samples``: none of them analysed); the
-        next window resets the debouncers as a gap."""
+        """A stream of windows that steps back within a run: the featurizer restarted
+        (its periods count from 0 again). Counted, with the raw samples between the
+        last window before and the first after (``upstream_outage_samples``: none of
+        them analysed); the next window resets the debouncers as a gap."""
         self.counters["upstream_restarts"] += 1
         if self._last_in is not None:
             outage = max(0.0, start_sample - self._last_in.start_sample)

@@ -29,8 +29,6 @@ from services._runner import (
 
 log = logging.getLogger("afm.inference")
 SERVICE = "inference"
-#: exit status when the stream's windows are not what the model reads
-EXIT_MISMATCH = 2
 
 
 class Receiver:
@@ -91,10 +89,6 @@ def serve(
         for payload, t_ns in rx.drain():
             publish(node.ingest(payload, t_ns))
         node.counters["receiver_overflow"] = rx.overflow
-        if node.mismatch and node.counters["windows_analysed"] == 0:
-            log.error("refusing the stream: %s", node.mismatch)
-            print(f"inference: error: {node.mismatch}", file=sys.stderr)
-            return EXIT_MISMATCH
         if node.due(time.time_ns()):
             t0 = time.perf_counter()
             batch = node.analyse()
@@ -107,6 +101,15 @@ def serve(
             node.counters["publish_us"] += int(1e6 * (time.perf_counter() - t1))
     publish(node.close(time.time_ns()))
     return 0
+
+
+def state(node: InferenceNode) -> str:
+    """What status says. Windows the model cannot read are the network's input, never
+    this service's configuration: they are refused and counted (``rejected_model_mismatch``)
+    and the service waits for windows it can read; status says why nothing is analysed."""
+    if node.mismatch and not node.counters["windows_analysed"]:
+        return f"waiting: every windows message refused ({node.mismatch})"
+    return "running"
 
 
 def main(
@@ -134,7 +137,7 @@ def main(
             instrument,
             SERVICE,
             lambda: node.counters,
-            lambda: "running",
+            lambda: state(node),
             lambda: node.run_id,
             gauges=node.gauges,
         ),

@@ -8,6 +8,13 @@ Periods are cut at drive phase 0, from the drive phase and frequency each chunk 
 a chunk that carries no phase falls back to upward crossings of the deflection's mean
 with hysteresis. A gap in sequence numbers or sample indices restarts the buffer (no
 period spans a gap); a malformed chunk is rejected with a reason and counted.
+
+A chunk is never configuration: one that goes back (``out_of_order``, ``overlap``) or
+jumps further ahead than the sample clock allows since the last accepted one
+(``implausible``: :func:`afm_core.streams.jump_limit`) is rejected and leaves the
+high-water mark as it was; a stream that keeps arriving, each chunk after the one before,
+while it is rejected (the same run replayed, a forged mark that got in) is taken up again
+after :data:`afm_core.streams.RESYNC_AFTER` chunks (``resyncs``).
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ from afm_core.features.kernels import (
     upward_crossings,
 )
 from afm_core.features.ring import RingBuffer, RingOverflowError
+from afm_core.streams import Resync, jump_limit
 
 Output = tuple[str, m.Message, dict[str, np.ndarray]]
 
@@ -84,6 +92,9 @@ class FeaturizerNode:
     def _restart_state(self) -> None:
         self._last_seq: int | None = None  # last accepted seq of this run
         self._expect_sample: int | None = None
+        self._last_t: int = 0  # when the last accepted chunk came (the caller's t_ns)
+        self._last_n: int = 1  # its samples
+        self._resync = Resync()
         self._rate: float | None = None
         self._calib: tuple[float, float] | None = None
         self._bounds: list[float] = []  # absolute positions of drive phase 0 not yet closed
@@ -124,25 +135,20 @@ class FeaturizerNode:
             if chunk.seq > 0:  # a run under way: this node started (or restarted) mid-run
                 self.counters["chunks_before_join"] += chunk.seq
                 self.counters["samples_before_join"] += chunk.first_sample
-        if self._rate is not None and chunk.sample_rate_hz != self._rate:
-            return self._reject(
-                "sample_rate_change", f"{chunk.sample_rate_hz} Hz in a {self._rate} Hz run"
-            )
         calib = (chunk.volts_per_lsb, chunk.nm_per_volt)
-        if self._calib is not None and calib != self._calib:
-            return self._reject("calibration_change", f"{calib} after {self._calib}")
+        refused = self._refuse(chunk, calib, t_ns)
+        if refused is not None:
+            if not self._resync.offer(chunk.seq, (chunk.sample_rate_hz, calib)):
+                return self._reject(*refused)
+            self.counters["resyncs"] += 1  # a stream that kept coming: it is this run's now
+            self._last_seq = self._expect_sample = self._rate = self._calib = None
+        self._resync.clear()
         if chunk.n_samples > c.capacity - 4 * self._margin - 4096:
             return self._reject("too_large", f"{chunk.n_samples} samples, capacity {c.capacity}")
         length = chunk.sample_rate_hz / chunk.drive_frequency_hz  # samples a period
         if chunk.drive_phase_rad is not None and not 2 <= length < math.inf:
             return self._reject(
                 "bad_frequency", f"{chunk.drive_frequency_hz} Hz: {length} samples a period"
-            )
-        if self._last_seq is not None and chunk.seq <= self._last_seq:
-            return self._reject("out_of_order", f"seq {chunk.seq} after {self._last_seq}")
-        if self._expect_sample is not None and chunk.first_sample < self._expect_sample:
-            return self._reject(
-                "overlap", f"first sample {chunk.first_sample} before {self._expect_sample}"
             )
         cut = "zero_crossing" if chunk.drive_phase_rad is None else "drive_phase"
         gap = self._last_seq is not None and (
@@ -177,6 +183,7 @@ class FeaturizerNode:
         self._scale = chunk.volts_per_lsb * chunk.nm_per_volt
         self._last_seq = chunk.seq
         self._expect_sample = chunk.first_sample + chunk.n_samples
+        self._last_t, self._last_n = t_ns, chunk.n_samples
         self.counters["chunks_ok"] += 1
         self.counters["samples_in"] += chunk.n_samples
         if cut == "drive_phase":
@@ -184,6 +191,32 @@ class FeaturizerNode:
         else:
             self._bounds.extend(self._crossing_bounds(chunk))
         return self._emit(chunk, t_ns)
+
+    def _refuse(
+        self, chunk: m.RawChunk, calib: tuple[float, float], t_ns: int
+    ) -> tuple[str, str] | None:
+        """Why this chunk cannot follow the last accepted one: another sample rate or
+        calibration within the run, a step back, or a jump further than the sample clock
+        runs in the time between them. (reason, detail), or None."""
+        if self._rate is not None and chunk.sample_rate_hz != self._rate:
+            return "sample_rate_change", f"{chunk.sample_rate_hz} Hz in a {self._rate} Hz run"
+        if self._calib is not None and calib != self._calib:
+            return "calibration_change", f"{calib} after {self._calib}"
+        last, expect = self._last_seq, self._expect_sample
+        if last is None or expect is None:
+            return None
+        if chunk.seq <= last:
+            return "out_of_order", f"seq {chunk.seq} after {last}"
+        if chunk.first_sample < expect:
+            return "overlap", f"first sample {chunk.first_sample} before {expect}"
+        limit = jump_limit(chunk.sample_rate_hz, t_ns - self._last_t)
+        ahead = max(chunk.first_sample - expect, (chunk.seq - last - 1) * self._last_n)
+        if ahead > limit:
+            return "implausible", (
+                f"seq {chunk.seq}, first sample {chunk.first_sample}: {ahead} samples ahead "
+                f"of seq {last} after {(t_ns - self._last_t) / 1e9:.3g} s (at most {limit:.3g})"
+            )
+        return None
 
     # --- period boundaries -----------------------------------------------------------
     def _phase_bounds(self, chunk: m.RawChunk) -> np.ndarray:

@@ -167,8 +167,10 @@ def test_mode2_alerts_match_the_truth_across_the_onset(chain) -> None:
         assert stop(chain.procs[name]) == 0
 
 
-def test_a_stream_of_other_windows_is_refused_with_a_clear_message(small_model) -> None:
-    """The featurizer cuts 200 points a period; the model reads 300: exit 2, saying so."""
+def test_a_stream_of_other_windows_is_refused_counted_and_the_service_stays(small_model) -> None:
+    """The featurizer cuts 200 points a period; the model reads 300. The windows are the
+    network's input, not inference's configuration: refused and counted, the log says
+    why, status says what it waits for, and it goes on serving until stopped (exit 0)."""
     ep = free_endpoint()
     cmds = stream_commands(
         ep, ["--start-hz", "166000", "--stop-hz", "166500", "--dwell", "0.002"], 131072
@@ -181,10 +183,23 @@ def test_a_stream_of_other_windows_is_refused_with_a_clear_message(small_model) 
             lambda s: {"fpga_sim", "featurizer", "inference"} <= set(s.statuses), 90
         )
         assert listener.control(command="start").ok
-        inf.communicate(timeout=60)
+
+        def refusing(s) -> bool:
+            st = s.statuses["inference"]
+            return st.counters.get("rejected_model_mismatch", 0) >= 20
+
+        assert listener.wait_for(refusing, 60), (
+            "inference counted no 20 refused windows messages in 60 s",
+            listener.statuses["inference"],
+        )
+        st = listener.statuses["inference"]
+        assert inf.poll() is None, "inference exited on a windows message"
+        assert st.state.startswith("waiting: every windows message refused"), st.state
+        assert st.counters.get("windows_analysed", 0) == 0
+        assert stop(inf) == 0
         err = log_of(inf)
-        assert inf.returncode == 2
         assert "the model reads 300 points" in err and "carries 200" in err, err
+        assert err.count("rejected windows (model_mismatch") <= 6  # the log is rate-limited
     finally:
         listener.close()
         for p in (*procs, inf):

@@ -309,3 +309,64 @@ def test_a_corrupt_chunk_is_refused_and_counted_and_the_stream_goes_on(small_tab
     c = node.counters
     assert c["rejected_corrupt"] == 1 and c["rejected"] == 1
     assert c["chunks_ok"] == 5 and c["gaps"] == 1 and c["samples_lost"] == 65536
+
+
+def _moved(payload: tuple, seq: int, first_sample: int) -> bytes:
+    msg, arrays, _ = payload
+    return bytes(
+        m.encode(msg.model_copy(update={"seq": seq, "first_sample": first_sample}), arrays)
+    )
+
+
+def test_a_forged_jump_ahead_is_implausible_and_not_the_new_mark(small_table) -> None:
+    """One chunk of the live run with seq 2**62: refused, and the real stream goes on
+    without a gap (it would otherwise be 'out of order' for good)."""
+    plan, table = small_table
+    payloads = raw_payloads(table, plan, n_chunks=10)
+    node = FeaturizerNode()
+    seen = []
+    node.on_reject = lambda reason, detail: seen.append(detail)
+    for _, _, p in payloads[:4]:
+        node.process_payload(p, 0)
+    node.process_payload(_moved(payloads[4], 2**62, 2**62), 1_000_000)
+    node.process_payload(_moved(payloads[4], payloads[4][0].seq, 2**40), 1_000_000)
+    periods = []
+    for _, _, p in payloads[4:]:
+        periods += node.process_payload(p, 2_000_000)
+    c = node.counters
+    assert c["rejected_implausible"] == 2 and c["rejected"] == 2, c
+    assert "samples ahead" in seen[0]
+    assert c["chunks_ok"] == 10 and c["gaps"] == 0 and c.get("resyncs", 0) == 0
+    assert sum(msg.n_periods for name, msg, _ in periods if name == keys.PERIODS) > 100
+
+
+def test_a_jump_the_clock_allows_is_a_gap_not_implausible(small_table) -> None:
+    """1000 chunks (0.26 s of samples) missing after 10 s of silence: loss, counted."""
+    plan, table = small_table
+    payloads = raw_payloads(table, plan, n_chunks=6)
+    node = FeaturizerNode()
+    for _, _, p in payloads[:3]:
+        node.process_payload(p, 0)
+    n = payloads[0][0].n_samples
+    for i, pl in enumerate(payloads[3:]):
+        node.process_payload(_moved(pl, 1003 + i, (1003 + i) * n), 10_000_000_000)
+    c = node.counters
+    assert c.get("rejected", 0) == 0 and c["gaps"] == 1 and c["samples_lost"] == 1000 * n
+
+
+def test_a_stream_that_keeps_coming_is_taken_up_again(small_table) -> None:
+    """A forged mark that got in first (a node's first chunk), then the same run played
+    again from seq 0: each time the real stream is adopted after RESYNC_AFTER chunks."""
+    from afm_core.streams import RESYNC_AFTER
+
+    plan, table = small_table
+    payloads = raw_payloads(table, plan, n_chunks=12)
+    node = FeaturizerNode()
+    node.process_payload(_moved(payloads[0], 2**62, 2**62), 0)  # accepted: nothing before
+    run(node, payloads)
+    c = node.counters
+    assert c["resyncs"] == 1 and c["rejected_out_of_order"] == RESYNC_AFTER - 1, c
+    assert c["chunks_ok"] == 1 + 12 - (RESYNC_AFTER - 1)
+    periods, _ = run(node, payloads)  # a replay of the same run
+    assert node.counters["resyncs"] == 2
+    assert sum(msg.n_periods for msg, _ in periods) > 50

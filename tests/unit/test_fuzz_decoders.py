@@ -635,7 +635,10 @@ def wild_chunks(draw):
 def test_featurizer_survives_any_header_the_schema_allows(chunks) -> None:
     """Valid chunks with extreme rates, frequencies, phases, calibrations and indices
     are processed or rejected, never raised; chunks_in = chunks_ok + rejected, and every
-    output is a message the codec takes back."""
+    output is a message the codec takes back. And the node still serves: a clean stream
+    of the same run after them is taken up within RESYNC_AFTER chunks, and measured."""
+    from afm_core.streams import RESYNC_AFTER
+
     node = FeaturizerNode(FEAT)
     for payload in chunks:
         for name, msg, arrays in node.process_payload(payload, 7):
@@ -643,6 +646,12 @@ def test_featurizer_survives_any_header_the_schema_allows(chunks) -> None:
             _round_trips(m.decode(m.encode(msg, arrays)))
     c = node.counters
     assert c["chunks_in"] == c["chunks_ok"] + c["rejected"] == len(chunks)
+    ok = c["chunks_ok"]
+    periods = 0
+    for k in range(RESYNC_AFTER + 6):
+        out = node.process_payload(good_chunk(k), 8)
+        periods += sum(msg.n_periods for name, msg, _ in out if name == keys.PERIODS)
+    assert c["chunks_ok"] - ok >= 6 and periods > 0, c
 
 
 class _Pub:
@@ -891,8 +900,11 @@ def test_inference_survives_extreme_finite_windows(tiny_model, data) -> None:
         out += node.process_payload(data.draw(extreme_windows(k)), 2**62)
     while node.queue:
         out += node.step(2**62)
-    assert node.counters["rejected"] == 0
-    assert node.counters["windows_analysed"] == node.counters["windows_in"]
+    c = node.counters
+    # jumps of 2**41 periods in no time are not believed (the stream's position is
+    # never taken from one message); every window that was taken is analysed
+    assert c["rejected"] == c["rejected_implausible"] + c["rejected_out_of_order"]
+    assert c["windows_analysed"] == c["windows_in"] > 0
     for _name, msg, arrays in out:
         _round_trips(m.decode(m.encode(msg, arrays or None)))
     node.gauges()

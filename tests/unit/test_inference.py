@@ -307,9 +307,12 @@ def test_hysteresis_defaults_come_from_the_probes(node_of) -> None:
         node_of(debounce=DebounceConfig(threshold_on=0.3, threshold_off=0.6))
 
 
-def test_a_featurizer_restart_within_a_run_is_a_counted_gap_not_out_of_order(node_of) -> None:
-    """Its windows restart at seq 0 and period 0 (the run goes on): none is rejected, the
-    restart and its outage are counted, an active mode clears with cause gap."""
+def test_a_featurizer_restart_within_a_run_is_taken_up_as_a_counted_gap(node_of) -> None:
+    """Its windows restart at seq 0 and period 0 (the run goes on): refused as going back
+    until RESYNC_AFTER have come one after another, then taken up; the restart and its
+    outage are counted, an active mode clears with cause gap and rises again."""
+    from afm_core.streams import RESYNC_AFTER
+
     node = node_of(batch=1, source_mode2="harmonic", debounce=DebounceConfig(windows=3))
     alerts = []
 
@@ -323,16 +326,41 @@ def test_a_featurizer_restart_within_a_run_is_a_counted_gap_not_out_of_order(nod
     assert [a.transition for a in alerts if a.mode == 2] == ["onset"]
     last_start = 1050 * per
     outage = 3 * FS  # three seconds of raw nobody featurized
-    for i in range(4):  # the new featurizer counts from 0
+    for i in range(12):  # the new featurizer counts from 0
         feed(i, 10 * i, last_start + outage + 10 * i * per)
-    assert node.counters.get("out_of_order", 0) == 0 and node.counters["rejected"] == 0
-    assert node.counters["upstream_restarts"] == 1
-    assert node.counters["upstream_outage_samples"] == int(outage)
+    k = RESYNC_AFTER - 1  # refused before the stream is believed
+    assert node.counters["rejected"] == node.counters["rejected_out_of_order"] == k
+    assert node.counters["upstream_restarts"] == node.counters["resyncs"] == 1
+    assert node.counters["upstream_outage_samples"] == int(outage + 10 * k * per)
     assert node.counters.get("gaps_seq", 0) == 0
-    assert node.counters["windows_in"] == 10
+    assert node.counters["windows_in"] == 6 + 12 - k
     transitions = [(a.transition, a.cause) for a in alerts if a.mode == 2]
     assert transitions == [("onset", "debounced"), ("clear", "gap"), ("onset", "debounced")]
     assert node.counters.get("messages_before_join", 0) == 0
+
+
+def test_one_forged_message_neither_freezes_the_modes_nor_resets_them(node_of) -> None:
+    """A windows message of the live run with period + 2**61, or seq 2**62, or seq 0: each
+    refused (implausible, out of order); the real stream goes on without a gap, and an
+    active mode is neither frozen nor cleared by it."""
+    node = node_of(batch=1, source_mode2="harmonic", debounce=DebounceConfig(windows=3))
+    alerts = []
+
+    def feed(payload, now_ns=0):
+        out = node.process_payload(payload, now_ns)
+        alerts.extend((msg.transition, msg.cause) for name, msg, _ in out if name == keys.ALERTS)
+
+    for i in range(6):
+        feed(windows_payload(i, [1000 + 10 * i], a6=0.5))
+    feed(windows_payload(6, [1060 + 2**61], a6=0.5))
+    feed(windows_payload(2**62, [1070], a6=0.5))
+    feed(windows_payload(0, [0], a6=0.5))
+    c = node.counters
+    assert c["rejected_implausible"] == 2 and c["rejected_out_of_order"] == 1, c
+    for i in range(6, 12):  # the real stream, then the mode clears on its own
+        feed(windows_payload(i, [1000 + 10 * i], a6=0.5 if i < 9 else 0.0))
+    assert c["rejected"] == 3 and c.get("gaps_seq", 0) == 0 and c.get("resyncs", 0) == 0
+    assert alerts == [("onset", "debounced"), ("clear", "debounced")]
 
 
 def test_a_node_started_mid_run_counts_what_it_never_saw(node_of) -> None:

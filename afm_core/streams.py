@@ -1,0 +1,62 @@
+"""What a stream's counters may do, and how a consumer finds a stream again.
+
+Every consumer keeps a high-water mark of what it accepted (a raw chunk's ``seq`` and
+``first_sample``, a window's ``period_index``, a key's ``seq``) and rejects what goes back.
+A mark taken from a single message is a mark anyone on the network can set: one raw chunk
+of the live run with ``seq = 2**62`` would make every real chunk after it "out of order",
+for good. So a consumer believes a forward jump only if the stream's rate allows it in the
+time since its last accepted message (:func:`jump_limit`), and a stream that it keeps
+rejecting while the messages follow one another (a source that really restarted, a replay
+of the same run) is adopted again after :data:`RESYNC_AFTER` of them (:class:`Resync`).
+Both are counted by the caller (``rejected_implausible``, ``resyncs``).
+"""
+
+from __future__ import annotations
+
+#: rejected messages in a row, each following the one before, that make a stream the
+#: consumer's again (8 raw chunks: 8 ms at 250 MS/s)
+RESYNC_AFTER = 8
+#: a forward jump is believed if it is at most twice the rate times the time since the
+#: last accepted message, plus this much of the rate (a burst, a consumer descheduled)
+SLACK_S = 1.0
+
+
+def jump_limit(rate_per_s: float, elapsed_ns: int, slack_s: float = SLACK_S) -> float:
+    """The largest forward step a stream of ``rate_per_s`` can take in ``elapsed_ns``
+    (a clock that went back counts as none elapsed)."""
+    return rate_per_s * (2.0 * max(elapsed_ns, 0) / 1e9 + slack_s)
+
+
+class Resync:
+    """Rejected messages that follow one another form a candidate stream; after ``after``
+    in a row it is adopted (:meth:`offer` answers True, and the caller restarts on it).
+
+    "Follow" is ``last < seq <= last + max_step``: a few messages lost on the way do not
+    break it, a forged one between real ones does. The caller calls :meth:`clear` when it
+    accepts a message: a candidate must arrive without the accepted stream between, so
+    a flood of forged messages cannot take over from a live source that keeps arriving.
+    """
+
+    def __init__(self, after: int = RESYNC_AFTER, max_step: int = 4) -> None:
+        if after < 1 or max_step < 1:
+            raise ValueError(f"after {after} and max_step {max_step} must be >= 1")
+        self.after, self.max_step = after, max_step
+        self.clear()
+
+    def clear(self) -> None:
+        self._last: tuple[object, int] | None = None
+        self._n = 0
+
+    def offer(self, seq: int, stream: object = None) -> bool:
+        """A rejected message of ``stream`` (e.g. its run id) with ``seq``: True when it
+        completes a candidate stream of ``after`` messages (then forgotten)."""
+        last = self._last
+        follows = (
+            last is not None and last[0] == stream and last[1] < seq <= last[1] + self.max_step
+        )
+        self._n = self._n + 1 if follows else 1
+        self._last = (stream, seq)
+        if self._n < self.after:
+            return False
+        self.clear()
+        return True
