@@ -147,7 +147,7 @@ class RawChunk(BinaryMessage):
 class SweepPlan(BaseModel):
     """A drive-frequency sweep at constant drive amplitude."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     start_hz: Annotated[float, _f("First drive frequency, Hz", gt=0)] = 161.0e3
     stop_hz: Annotated[float, _f("Last drive frequency, Hz", gt=0)] = 177.6e3
@@ -228,7 +228,14 @@ class ControlRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    command: Annotated[Literal["start", "stop", "set_sweep", "state"], _f("What to do")]
+    command: Annotated[
+        Literal["start", "stop", "set_sweep", "cancel", "state"],
+        _f(
+            "What to do. set_sweep is answered at once: the sweep is checked, then its "
+            "orbits are computed in the background (pending_sweep, pending_progress) and "
+            "it is in force when they are done; cancel stops that computation"
+        ),
+    ]
     sweep: Annotated[SweepPlan | None, _f("The new sweep, for set_sweep")] = None
 
 
@@ -245,6 +252,17 @@ class ControlReply(BaseModel):
     run_start: Annotated[
         RunStart | None,
         _f("The running run's RunStart, as published (a late joiner learns the run here)"),
+    ] = None
+    pending_sweep: Annotated[
+        SweepPlan | None,
+        _f("A sweep accepted whose orbits are being computed; in force (sweep) when done"),
+    ] = None
+    pending_progress: Annotated[
+        float | None, _f("Fraction of the pending sweep's orbits computed", ge=0, le=1)
+    ] = None
+    sweep_error: Annotated[
+        str | None,
+        _f("Why the last accepted sweep did not come into force (cancelled, or no orbit)"),
     ] = None
 
 

@@ -13,6 +13,7 @@ import math
 import queue
 import secrets
 import sys
+import threading
 import time
 import uuid
 from collections import Counter
@@ -20,7 +21,7 @@ from collections.abc import Callable
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from afm_core import keys
 from afm_core import messages as m
@@ -30,7 +31,7 @@ from afm_core.sim.fpga import (
     FpgaEmulator,
     SweepTable,
     build_table,
-    check_plan,
+    check_sweep,
     plan_omegas,
 )
 from afm_core.sim.params import SimParams, preset
@@ -78,6 +79,23 @@ class FpgaSimSettings(BaseModel):
     wait_s: Annotated[
         float, Field(description="The longest that wait lasts; then the run starts anyway", ge=0)
     ] = 60.0
+    max_sweep_mib: Annotated[
+        float,
+        Field(
+            description="Memory a sweep's orbits and step buffers may hold, MiB: a sweep of "
+            "more steps is refused before anything is computed",
+            gt=0,
+        ),
+    ] = 512.0
+
+    @model_validator(mode="after")
+    def _playable(self) -> FpgaSimSettings:
+        check_sweep(self.sim, self.adc, self.sweep, self.sweep_budget)
+        return self
+
+    @property
+    def sweep_budget(self) -> int:
+        return int(self.max_sweep_mib * (1 << 20))
 
 
 class Pacer:
@@ -107,17 +125,105 @@ class Pacer:
             self._sleep(delay)
 
 
-def compute_table(settings: FpgaSimSettings, quiet: bool = False) -> SweepTable:
+def compute_table(
+    settings: FpgaSimSettings,
+    quiet: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> SweepTable:
+    """The steady orbits of the settings' sweep (a progress bar on stderr unless
+    ``quiet``, or ``progress`` called with 1 after every step); ValueError if some
+    frequency has none (NaN orbits, whose Truth would end the service at its first tick)."""
     from afm_core.cli import progress_bars
 
     s = settings.sweep
     total = len(plan_omegas(settings.sim, s)) * (2 if s.direction == "both" else 1)
-    return build_table(
+    table = build_table(
         settings.sim,
         s,
         settings.adc.orbit_points,
-        progress=progress_bars(quiet)("steady orbits", total),
+        progress=progress or progress_bars(quiet)("steady orbits", total),
     )
+    if not (np.isfinite(table.table_nm).all() and np.isfinite(table.result.rms_q).all()):
+        raise ValueError("no steady orbit at some of its frequencies")
+    return table
+
+
+class Cancelled(Exception):  # noqa: N818 (a request, not a bug)
+    """A sweep computation stopped by a cancel command (or the service stopping)."""
+
+
+class SweepJob:
+    """A sweep's orbits, computed on their own thread: the control loop answers at once
+    and keeps the clock; the loop puts the table in force when :attr:`done`."""
+
+    def __init__(self, settings: FpgaSimSettings, steps: int) -> None:
+        self.settings, self.steps = settings, steps
+        self.computed = 0
+        self.table: SweepTable | None = None
+        self.error: str | None = None
+        self._cancel = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sweep-orbits", daemon=True)
+        self._thread.start()
+
+    def _step(self, n: int) -> None:
+        if self._cancel.is_set():
+            raise Cancelled
+        self.computed += n
+
+    def _run(self) -> None:
+        t0 = time.monotonic()
+        try:
+            self.table = compute_table(self.settings, quiet=True, progress=self._step)
+            log.info("sweep computed: %d steps in %.1f s", self.steps, time.monotonic() - t0)
+        except Cancelled:
+            self.error = f"cancelled after {self.computed} of {self.steps} orbits"
+        except Exception as exc:  # NaN orbits, memory: the sweep is not put in force
+            self.error = f"sweep refused: {exc}"
+            log.warning("sweep not put in force: %s", exc)
+
+    @property
+    def done(self) -> bool:
+        return not self._thread.is_alive()
+
+    @property
+    def progress(self) -> float:
+        return min(1.0, self.computed / max(self.steps, 1))
+
+    def cancel(self, wait_s: float = 10.0) -> None:
+        self._cancel.set()
+        self._thread.join(wait_s)
+
+
+class Command:
+    """A control request between Zenoh's thread and the loop. Either the loop takes it
+    (and its caller gets the reply) or the caller gives up first (and the loop never
+    carries it out): a command is never applied after its caller was told it failed."""
+
+    def __init__(self, req: m.ControlRequest) -> None:
+        self.req = req
+        self.reply: m.ControlReply | None = None
+        self.answered = threading.Event()
+        self._lock = threading.Lock()
+        self._state = "queued"
+
+    def _move(self, to: str) -> bool:
+        with self._lock:
+            if self._state != "queued":
+                return False
+            self._state = to
+            return True
+
+    def take(self) -> bool:
+        """The loop's: True if the caller still waits (then answer it)."""
+        return self._move("taken")
+
+    def abandon(self) -> bool:
+        """The caller's, on timeout: True if the loop had not taken it (it never will)."""
+        return self._move("abandoned")
+
+    def answer(self, reply: m.ControlReply) -> None:
+        self.reply = reply
+        self.answered.set()
 
 
 class FpgaSim:
@@ -151,11 +257,17 @@ class FpgaSim:
         self.emu: FpgaEmulator | None = None
         self.run_id = ""
         self.state = "idle"
-        self._commands: queue.Queue[tuple[m.ControlRequest, queue.Queue]] = queue.Queue()
+        self._commands: queue.Queue[Command] = queue.Queue()
+        self.job: SweepJob | None = None  # a sweep being computed
+        self.sweep_error: str | None = None  # why the last accepted sweep is not in force
         session.queryable(keys.key(inst, keys.CONTROL), self._on_query)
         session.queryable(keys.key(inst, keys.STATE), self._on_state)
 
     # --- control -------------------------------------------------------------------
+    #: the longest a caller waits for the loop (which answers within a chunk); a command
+    #: not taken by then is never carried out, and the caller is told so
+    ANSWER_S = 2.0
+
     def _on_query(self, payload: bytes) -> bytes:
         """Zenoh's thread: hand the command to the loop and wait for its answer."""
         try:
@@ -163,14 +275,15 @@ class FpgaSim:
         except Exception as exc:
             self.counters["control_rejected"] += 1
             return self._reply(False, f"bad request: {exc}").model_dump_json().encode()
-        answer: queue.Queue = queue.Queue(1)
-        self._commands.put((req, answer))
-        try:
-            return answer.get(timeout=60).model_dump_json().encode()
-        except queue.Empty:
-            return (
-                self._reply(False, "the service did not answer in 60 s").model_dump_json().encode()
-            )
+        cmd = Command(req)
+        self._commands.put(cmd)
+        if not cmd.answered.wait(self.ANSWER_S) and cmd.abandon():
+            self.counters["control_unanswered"] += 1
+            error = f"not carried out: the service did not take it within {self.ANSWER_S} s"
+            return self._reply(False, error).model_dump_json().encode()
+        cmd.answered.wait()  # taken: its reply is a moment away
+        assert cmd.reply is not None
+        return cmd.reply.model_dump_json().encode()
 
     def _on_state(self, payload: bytes) -> bytes:
         """Zenoh's thread: the state, read only (whatever the query carries)."""
@@ -178,6 +291,7 @@ class FpgaSim:
         return self._reply(True).model_dump_json().encode()
 
     def _reply(self, ok: bool, error: str | None = None) -> m.ControlReply:
+        job = self.job
         return m.ControlReply(
             ok=ok,
             state=self.state,
@@ -185,12 +299,29 @@ class FpgaSim:
             sweep=self.settings.sweep,
             error=error,
             run_start=self.run_start if self.state == "running" else None,
+            pending_sweep=job.settings.sweep if job is not None else None,
+            pending_progress=job.progress if job is not None else None,
+            sweep_error=self.sweep_error,
         )
 
     def _handle(self, req: m.ControlRequest) -> m.ControlReply:
         self.counters[f"control_{req.command}"] += 1
+        self.poll_job()
+        job = self.job
         if req.command == "state":
             return self._reply(True)
+        if req.command == "cancel":
+            if job is None:
+                return self._reply(False, "no sweep is being computed")
+            job.cancel()
+            self.poll_job()
+            return self._reply(True)
+        if job is not None and req.command in ("start", "set_sweep"):
+            return self._reply(
+                False,
+                f"a sweep is being computed ({job.computed} of {job.steps} orbits): "
+                "wait for it, or cancel",
+            )
         if req.command == "start":
             if self.state == "running":
                 return self._reply(False, "already running; stop first")
@@ -201,23 +332,38 @@ class FpgaSim:
                 return self._reply(False, "not running")
             self.stop_run("stopped", "control: stop")
             return self._reply(True)
-        # set_sweep
+        # set_sweep: checked here, before anything is computed; computed off the loop
         if req.sweep is None:
             return self._reply(False, "set_sweep needs a sweep")
         if self.state == "running":
             return self._reply(False, "stop the run before changing the sweep")
         settings = self.settings.model_copy(update={"sweep": req.sweep})
         try:
-            table = compute_table(settings, quiet=True)
-            # what start builds: a dwell of 1e300 s overflows here rather than at start
-            check_plan(table, settings.adc, settings.sweep)
-        except (ValueError, OverflowError, MemoryError) as exc:  # steps: inf, or 1e12
+            steps = check_sweep(settings.sim, settings.adc, req.sweep, settings.sweep_budget)
+        except ValueError as exc:
             return self._reply(False, f"sweep refused: {exc}")
-        if not (np.isfinite(table.table_nm).all() and np.isfinite(table.result.rms_q).all()):
-            # e.g. 1 kHz: NaN orbits, whose Truth would end the service at its first tick
-            return self._reply(False, "sweep refused: no steady orbit at some of its frequencies")
-        self.settings, self.table = settings, table
+        self.sweep_error = None
+        self.job = SweepJob(settings, steps)
+        log.info("sweep accepted: computing %d orbits", steps)
         return self._reply(True)
+
+    def poll_job(self) -> None:
+        """Put a computed sweep in force (or note why not) once its job is done."""
+        job = self.job
+        if job is None or not job.done:
+            return
+        self.job = None
+        if job.table is None:
+            self.sweep_error = job.error
+            self.counters["sweeps_not_in_force"] += 1
+            return
+        self.settings, self.table = job.settings, job.table
+        self.counters["sweeps_in_force"] += 1
+
+    def gauges(self) -> dict[str, float]:
+        """Status gauges: the pending sweep's progress (absent when none)."""
+        job = self.job
+        return {} if job is None else {"sweep_progress": job.progress}
 
     # --- runs ----------------------------------------------------------------------
     def start_run(self) -> None:
@@ -343,10 +489,11 @@ class FpgaSim:
             self.start_run()
         while not stopper.stopped:
             try:
-                req, answer = self._commands.get_nowait()
-                answer.put(self._handle(req))
+                cmd = self._commands.get_nowait()
+                if cmd.take():
+                    cmd.answer(self._handle(cmd.req))
             except queue.Empty:
-                pass
+                self.poll_job()
             if self.state == "running":
                 self.tick()
             elif self.settings.exit_when_done and self.emu is not None and self.emu.done:
@@ -355,6 +502,8 @@ class FpgaSim:
                 stopper.wait(0.05)
         if self.state == "running":
             self.stop_run("stopped", "service stopped")
+        if self.job is not None:
+            self.job.cancel()
         return 0
 
 
@@ -422,6 +571,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="the longest that wait lasts (default: %(default)s)",
     )
     a.add_argument(
+        "--max-sweep-mib",
+        type=float,
+        default=FpgaSimSettings().max_sweep_mib,
+        metavar="MIB",
+        help="memory a sweep's orbits may hold; a sweep of more steps is refused before "
+        "any is computed (default: %(default)s)",
+    )
+    a.add_argument(
         "--pace",
         choices=["realtime", "max"],
         default="realtime",
@@ -469,12 +626,17 @@ def settings_from_args(args: argparse.Namespace) -> FpgaSimSettings:
         fifo_chunks=args.fifo_chunks,
         wait_for=args.wait_for,
         wait_s=args.wait_s,
+        max_sweep_mib=args.max_sweep_mib,
     )
 
 
 def main(settings: FpgaSimSettings, transport: TransportConfig, quiet: bool = False) -> int:
     stopper = Stopper()
-    table = compute_table(settings, quiet)
+    try:
+        table = compute_table(settings, quiet)
+    except ValueError as exc:
+        print(f"fpga_sim: error: the sweep cannot be played: {exc}", file=sys.stderr)
+        return 2
     if stopper.stopped:
         return 0
     with Session(transport) as session:
@@ -486,6 +648,7 @@ def main(settings: FpgaSimSettings, transport: TransportConfig, quiet: bool = Fa
             lambda: svc.counters,
             lambda: svc.state,
             lambda: svc.run_id,
+            gauges=svc.gauges,
         ):
             return svc.serve(stopper)
 

@@ -213,14 +213,64 @@ def chunks_per_step(adc: AdcConfig, plan: m.SweepPlan) -> int:
     return max(1, math.ceil(plan.dwell_s * adc.sample_rate_hz / adc.chunk_samples))
 
 
-def check_plan(table: SweepTable, adc: AdcConfig, plan: m.SweepPlan) -> None:
-    """Raise what building an emulator of ``plan`` would (ValueError, OverflowError),
-    without its noise table and step buffers (tens of MB): a sweep command is checked
-    when it is set, and the emulator is built once, when the run starts."""
-    chunks_per_step(adc, plan)
-    f0 = table.result.f0_hz
-    for st in table.steps():
-        cycle(adc.sample_rate_hz / (st.omega * f0))
+#: drive frequencies a sweep may use, as multiples of the first free resonance f0: the
+#: model is this cantilever's three modes around f0 (the paper sweeps 0.97-1.07 f0);
+#: far from it the orbits say nothing about a real one
+DRIVE_RANGE_F0 = (0.5, 2.0)
+#: samples a drive period at least: well above Nyquist, so that the featurizer's
+#: 31-sample derivative sees a period as many of its windows
+MIN_SAMPLES_PER_PERIOD = 100
+
+
+def step_bytes(points: int, cycle_samples: int) -> int:
+    """Memory one step of a sweep holds: its orbit (q, qdot of three modes, u, udot at
+    float64, ``points`` a period), the emulator's tables of it, and its cycle buffer."""
+    return points * 8 * 8 + (TABLE + 1) * 4 * 2 + points * 4 + cycle_samples * 4
+
+
+def check_sweep(params: SimParams, adc: AdcConfig, plan: m.SweepPlan, budget_bytes: int) -> int:
+    """Refuse, before any orbit is computed, a sweep this instrument cannot play: the
+    ValueError names the field. Frequencies within :data:`DRIVE_RANGE_F0` of f0 and at
+    least :data:`MIN_SAMPLES_PER_PERIOD` samples a period, a dwell a clock reaches, and
+    no more steps than ``budget_bytes`` of memory hold (:func:`step_bytes`). Returns
+    the number of steps (both directions)."""
+    for name in ("start_hz", "stop_hz", "step_hz", "dwell_s"):
+        v = getattr(plan, name)
+        if not math.isfinite(v) or v <= 0:
+            raise ValueError(f"{name} = {v}: must be a finite number above 0")
+    f0, fs = params.f0_hz, adc.sample_rate_hz
+    lo, hi = DRIVE_RANGE_F0[0] * f0, min(DRIVE_RANGE_F0[1] * f0, fs / MIN_SAMPLES_PER_PERIOD)
+    for name in ("start_hz", "stop_hz"):
+        v = getattr(plan, name)
+        if not lo <= v <= hi:
+            raise ValueError(
+                f"{name} = {v:.6g} Hz: outside {lo:.6g}..{hi:.6g} Hz (this cantilever's "
+                f"f0 = {f0:.6g} Hz, {DRIVE_RANGE_F0[0]}-{DRIVE_RANGE_F0[1]} f0, and "
+                f"{MIN_SAMPLES_PER_PERIOD} samples a period at {fs:.6g} S/s)"
+            )
+    if plan.stop_hz <= plan.start_hz:
+        raise ValueError(f"stop_hz = {plan.stop_hz:.6g}: must be above start_hz")
+    per_direction = math.floor((plan.stop_hz - plan.start_hz) / plan.step_hz + 1e-9) + 1
+    n = per_direction * (2 if plan.direction == "both" else 1)
+    repeat = n // per_direction
+    need = n * step_bytes(adc.orbit_points, 0)  # n may be 1e12: judge it before any loop
+    if need <= budget_bytes:
+        cycles = [cycle(fs / (float(o) * f0))[1] for o in plan_omegas(params, plan)]
+        need = repeat * sum(step_bytes(adc.orbit_points, c) for c in cycles)
+    if need > budget_bytes:
+        raise ValueError(
+            f"step_hz = {plan.step_hz:.6g}: {float(n):.6g} steps would hold "
+            f"{need / 2**20:.6g} MiB, "
+            f"over the {budget_bytes / 2**20:.0f} MiB allowed (a larger step or a "
+            "narrower range)"
+        )
+    try:
+        chunks_per_step(adc, plan)
+    except OverflowError:
+        raise ValueError(f"dwell_s = {plan.dwell_s}: more chunks than a clock counts") from None
+    if chunks_per_step(adc, plan) * n * adc.chunk_samples >= 2**62:
+        raise ValueError(f"dwell_s = {plan.dwell_s}: a sweep of more than 2**62 samples")
+    return n
 
 
 #: (key name, message, payload): what fpga_sim publishes for one chunk

@@ -161,7 +161,11 @@ def test_control_commands_and_clear_errors(pipeline) -> None:
     assert not bad.ok and "needs a sweep" in bad.error
     new = m.SweepPlan(start_hz=166e3, stop_hz=166.5e3, step_hz=500, dwell_s=0.001, repeats=1)
     changed = listener.control(command="set_sweep", sweep=new.model_dump())
-    assert changed.ok and changed.sweep == new
+    assert changed.ok and changed.pending_sweep == new  # answered at once, then computed
+    assert poll(lambda: listener.control(command="state").sweep == new, 30, 0.1), (
+        "the sweep set was not in force within 30 s",
+        listener.control(command="state"),
+    )
     refused = listener.control(command="stop")
     assert not refused.ok and "not running" in refused.error
     with pytest.raises(QueryError, match="bad request"):

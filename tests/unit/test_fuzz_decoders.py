@@ -968,16 +968,20 @@ def fpga_parts():
 
 
 class _Inline(queue.Queue):
-    """The service loop's command queue, run at once: ``serve`` does exactly
-    ``answer.put(self._handle(req))`` with what it takes from it."""
+    """The service loop's command queue, run at once: ``serve`` does exactly this with
+    each command it takes; a sweep's orbits are waited for, as the loop's next turns
+    would (``poll_job``)."""
 
     def __init__(self, sim) -> None:
         super().__init__()
         self.sim = sim
 
     def put(self, item, block=True, timeout=None) -> None:
-        req, answer = item
-        answer.put(self.sim._handle(req))
+        if item.take():
+            item.answer(self.sim._handle(item.req))
+        if self.sim.job is not None:
+            self.sim.job._thread.join(60)
+            self.sim.poll_job()
 
 
 def _sim(fpga_parts):
@@ -1060,6 +1064,22 @@ def test_control_queryable_answers_every_payload(fpga_parts, data) -> None:
             assert not reply.ok
         if sim.state == "running":
             sim.tick()  # what the loop does next: a chunk of the sweep in force
+
+
+def test_a_command_its_caller_gave_up_on_is_never_carried_out(fpga_parts) -> None:
+    """The loop did not take a start within ANSWER_S (it was busy): the caller is told
+    it was not carried out, and the loop, coming to it later, drops it."""
+    from services.fpga_sim import FpgaSim, Pacer
+
+    s, table = fpga_parts
+    sim = FpgaSim(s, _Session([]), Pacer("max"), table)
+    sim.ANSWER_S = 0.05
+    handler = sim.session.queryables[keys.key("sim0", keys.CONTROL)]
+    reply = m.ControlReply.model_validate_json(handler(b'{"command": "start"}'))
+    assert not reply.ok and reply.error.startswith("not carried out"), reply
+    cmd = sim._commands.get_nowait()  # what the loop finds next
+    assert not cmd.take() and sim.state == "idle"
+    assert sim.counters["control_unanswered"] == 1
 
 
 def test_a_sweep_the_simulator_cannot_play_is_refused_not_started(fpga_parts) -> None:
