@@ -537,6 +537,7 @@ def good_chunk(k: int, **over) -> bytes:
 #: chunks that decode but that the node must refuse, made against the next good chunk k
 SEMANTIC_CHUNKS = {
     "out_of_order": lambda k: good_chunk(k - 1),
+    "implausible": lambda k: good_chunk(k, seq=2**62, first_sample=2**62),
     "overlap": lambda k: good_chunk(k, first_sample=k * CHUNK - 1),
     "sample_rate_change": lambda k: good_chunk(k, sample_rate_hz=2e6),
     "calibration_change": lambda k: good_chunk(k, nm_per_volt=21.0),
@@ -795,6 +796,7 @@ SEMANTIC_WINDOWS = {
     "bad_frequency": lambda k: windows_payload(k, [20 * k, 20 * k + 10], freq=[F_HZ, 0.0]),
     "model_mismatch": lambda k: windows_payload(k, [20 * k], points=200),
     "out_of_order": lambda k: windows_payload(k, [20 * k - 30]),
+    "implausible": lambda k: windows_payload(k, [20 * k + 2**61]),
 }
 windows_garbage = (garbage | valid(largest=2)).filter(
     lambda p: rejection(p, m.PeriodWindows) is not None
