@@ -51,7 +51,7 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.model.flags import MODES, FlagSet, window_features
 from afm_core.model.predictor import ModelMismatch, Predictor
-from afm_core.streams import Resync, jump_limit
+from afm_core.streams import Position, Resync, jump_limit, missed_before
 
 Output = tuple[str, m.Message, dict[str, np.ndarray]]
 #: the sources that ``both`` combines
@@ -287,6 +287,9 @@ class InferenceNode:
         self._warm_up()
         self.queue: deque[Window] = deque()
         self._run: str | None = None
+        #: where a predecessor of this node stopped (the service hands it over at start):
+        #: a restart mid-run counts as missed what came after it, not the whole run
+        self.resumed: Position | None = None
         self._seq_out = dict.fromkeys((keys.PRED, keys.MODES, keys.ALERTS), 0)
         self._new_run_state()
 
@@ -325,6 +328,12 @@ class InferenceNode:
     def run_id(self) -> str:
         return self._run or ""
 
+    def position(self) -> Position | None:
+        """The last windows message accepted, for a successor (None before any)."""
+        if self._run is None or self._last_msg_seq is None:
+            return None
+        return Position(run_id=self._run, seq=self._last_msg_seq)
+
     # --- input ----------------------------------------------------------------------
     def process_payload(self, payload: bytes, now_ns: int) -> list[Output]:
         """Queue one windows payload and analyse every batch that is then full."""
@@ -362,7 +371,9 @@ class InferenceNode:
         if msg.run_id != self._run:
             out += self._run_change(msg.run_id, now_ns)
             if msg.seq > 0:  # a run under way: this node started (or restarted) mid-run
-                self.counters["messages_before_join"] += msg.seq
+                missed, _ = missed_before(self.resumed, msg.run_id, msg.seq)
+                self.counters["messages_before_join"] += missed
+            self.resumed = None  # it speaks of one run only
         last_seq = self._last_msg_seq
         refused = self._refuse(msg, index, now_ns)
         restarted = False
@@ -417,8 +428,9 @@ class InferenceNode:
         if index[0] <= last.period_index:
             return "out_of_order", f"periods {index.tolist()} after {last.period_index}"
         elapsed = now_ns - last.received_ns
-        periods = jump_limit(last.drive_frequency_hz, elapsed)
-        messages = jump_limit(last.drive_frequency_hz / self._thin, elapsed)
+        late = last.received_ns - last.raw_t_ns if last.raw_t_ns else 0
+        periods = jump_limit(last.drive_frequency_hz, elapsed, late)
+        messages = jump_limit(last.drive_frequency_hz / self._thin, elapsed, late)
         ahead = int(index[-1]) - last.period_index
         if ahead > periods or (last_seq is not None and msg.seq - last_seq - 1 > messages):
             return "implausible", (

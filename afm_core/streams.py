@@ -13,6 +13,10 @@ Both are counted by the caller (``rejected_implausible``, ``resyncs``).
 
 from __future__ import annotations
 
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field
+
 #: rejected messages in a row, each following the one before, that make a stream the
 #: consumer's again (8 raw chunks: 8 ms at 250 MS/s)
 RESYNC_AFTER = 8
@@ -21,10 +25,21 @@ RESYNC_AFTER = 8
 SLACK_S = 1.0
 
 
-def jump_limit(rate_per_s: float, elapsed_ns: int, slack_s: float = SLACK_S) -> float:
+#: the most a message's lateness (received minus published) widens the limit: a consumer
+#: descheduled for seconds takes the messages it queued meanwhile, then a fresh one that is
+#: seconds ahead of them, moments later
+MAX_LATE_S = 60.0
+
+
+def jump_limit(
+    rate_per_s: float, elapsed_ns: int, late_ns: int = 0, slack_s: float = SLACK_S
+) -> float:
     """The largest forward step a stream of ``rate_per_s`` can take in ``elapsed_ns``
-    (a clock that went back counts as none elapsed)."""
-    return rate_per_s * (2.0 * max(elapsed_ns, 0) / 1e9 + slack_s)
+    since the last accepted message, which was ``late_ns`` old when it was received
+    (clamped to 0..:data:`MAX_LATE_S`: a clock that went back counts as none, a source
+    clock far off, or a forged time, as at most that)."""
+    late = min(max(late_ns, 0) / 1e9, MAX_LATE_S)
+    return rate_per_s * (2.0 * (max(elapsed_ns, 0) / 1e9 + late) + slack_s)
 
 
 class Resync:
@@ -60,3 +75,23 @@ class Resync:
             return False
         self.clear()
         return True
+
+
+class Position(BaseModel):
+    """Where a consumer is in a run: the last message it accepted (and, for raw, the
+    sample after it). A consumer that restarts mid-run and is handed its predecessor's
+    position counts as missed only what came after it (``*_before_join``), not the run."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    run_id: str
+    seq: Annotated[int, Field(ge=0)]
+    next_sample: Annotated[int, Field(ge=0)] = 0
+
+
+def missed_before(position: Position | None, run_id: str, seq: int) -> tuple[int, int]:
+    """(messages, from sample) a consumer never saw before a first message of ``run_id``
+    with ``seq``: from the run's start, or from ``position`` if it is of that run."""
+    if position is None or position.run_id != run_id or position.seq >= seq:
+        return seq, 0
+    return seq - position.seq - 1, position.next_sample

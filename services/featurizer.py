@@ -15,6 +15,7 @@ from afm_core import messages as m
 from afm_core.features.node import FeaturizerConfig, FeaturizerNode
 from afm_core.model.shipped import default_points
 from afm_core.transport import Session, TransportConfig
+from services._resume import ResumeFile
 from services._runner import (
     RejectLog,
     StatusBeat,
@@ -34,9 +35,12 @@ def serve(
         name: session.publisher(keys.key(instrument, name)) for name in (keys.PERIODS, keys.WINDOWS)
     }
     inbox = session.inbox(keys.key(instrument, keys.RAW), maxsize=inbox_size)
+    resume = ResumeFile(instrument, SERVICE)
+    node.resumed = resume.load()
     while not stopper.stopped:
         item = inbox.get(timeout=0.2)
         node.counters["raw_via_shm"] = inbox.via_shm
+        resume.save(node.position())
         if item is None:
             continue
         t0 = time.perf_counter()
@@ -46,6 +50,7 @@ def serve(
             pubs[name].put(m.encode(msg, arrays))
         node.counters["process_us"] += int(1e6 * (t1 - t0))
         node.counters["publish_us"] += int(1e6 * (time.perf_counter() - t1))
+    resume.save(node.position(), force=True)
     return 0
 
 

@@ -19,6 +19,7 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.inference import DebounceConfig, InferenceConfig, InferenceNode
 from afm_core.transport import Session, TransportConfig
+from services._resume import ResumeFile
 from services._runner import (
     RejectLog,
     StatusBeat,
@@ -69,6 +70,8 @@ def serve(
         for name in (keys.PRED, keys.MODES, keys.ALERTS)
     }
     rx = Receiver()
+    resume = ResumeFile(instrument, SERVICE)
+    node.resumed = resume.load()
     session.subscribe(keys.key(instrument, keys.WINDOWS), rx.on_sample)
 
     def publish(outputs) -> None:
@@ -89,6 +92,7 @@ def serve(
         for payload, t_ns in rx.drain():
             publish(node.ingest(payload, t_ns))
         node.counters["receiver_overflow"] = rx.overflow
+        resume.save(node.position())
         if node.due(time.time_ns()):
             t0 = time.perf_counter()
             batch = node.analyse()
@@ -100,6 +104,7 @@ def serve(
             node.counters["model_us"] += int(1e6 * (t1 - t0))
             node.counters["publish_us"] += int(1e6 * (time.perf_counter() - t1))
     publish(node.close(time.time_ns()))
+    resume.save(node.position(), force=True)
     return 0
 
 

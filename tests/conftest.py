@@ -11,6 +11,13 @@ from afm_core.sim.sweep import SweepResult, run_sweep, sweep_omegas
 TAPPING_GRID = sweep_omegas(0.97, 1.07, 0.001)
 
 
+@pytest.fixture(autouse=True)
+def _own_state_dir(tmp_path_factory, monkeypatch) -> None:
+    """Each test's services keep their run positions (services/_resume.py) apart from
+    every other test's and from a user's live instrument."""
+    monkeypatch.setenv("AFM_STATE_DIR", str(tmp_path_factory.mktemp("state")))
+
+
 @pytest.fixture(scope="session")
 def d1_sweep() -> SweepResult:
     """dataset1, y = 0.0063, forward then backward, 200 points a period."""

@@ -37,7 +37,7 @@ from afm_core.features.kernels import (
     upward_crossings,
 )
 from afm_core.features.ring import RingBuffer, RingOverflowError
-from afm_core.streams import Resync, jump_limit
+from afm_core.streams import Position, Resync, jump_limit, missed_before
 
 Output = tuple[str, m.Message, dict[str, np.ndarray]]
 
@@ -86,6 +86,9 @@ class FeaturizerNode:
         self._margin = self.deriv.half + 3
         self._run: str | None = None
         self._seq_out = {keys.PERIODS: 0, keys.WINDOWS: 0}
+        #: where a predecessor of this node stopped (the service hands it over at start):
+        #: a restart mid-run counts as missed what came after it, not the whole run
+        self.resumed: Position | None = None
         self._restart_state()
 
     # --- state -------------------------------------------------------------------
@@ -94,6 +97,7 @@ class FeaturizerNode:
         self._expect_sample: int | None = None
         self._last_t: int = 0  # when the last accepted chunk came (the caller's t_ns)
         self._last_n: int = 1  # its samples
+        self._last_late: int = 0  # ns between its publication and t_ns
         self._resync = Resync()
         self._rate: float | None = None
         self._calib: tuple[float, float] | None = None
@@ -133,8 +137,10 @@ class FeaturizerNode:
         if chunk.run_id != self._run:
             self._new_run(chunk.run_id)
             if chunk.seq > 0:  # a run under way: this node started (or restarted) mid-run
-                self.counters["chunks_before_join"] += chunk.seq
-                self.counters["samples_before_join"] += chunk.first_sample
+                missed, since = missed_before(self.resumed, chunk.run_id, chunk.seq)
+                self.counters["chunks_before_join"] += missed
+                self.counters["samples_before_join"] += max(chunk.first_sample - since, 0)
+            self.resumed = None  # it speaks of one run only
         calib = (chunk.volts_per_lsb, chunk.nm_per_volt)
         refused = self._refuse(chunk, calib, t_ns)
         if refused is not None:
@@ -184,6 +190,7 @@ class FeaturizerNode:
         self._last_seq = chunk.seq
         self._expect_sample = chunk.first_sample + chunk.n_samples
         self._last_t, self._last_n = t_ns, chunk.n_samples
+        self._last_late = t_ns - chunk.t_ns  # how stale it was (the source's clock)
         self.counters["chunks_ok"] += 1
         self.counters["samples_in"] += chunk.n_samples
         if cut == "drive_phase":
@@ -209,7 +216,7 @@ class FeaturizerNode:
             return "out_of_order", f"seq {chunk.seq} after {last}"
         if chunk.first_sample < expect:
             return "overlap", f"first sample {chunk.first_sample} before {expect}"
-        limit = jump_limit(chunk.sample_rate_hz, t_ns - self._last_t)
+        limit = jump_limit(chunk.sample_rate_hz, t_ns - self._last_t, self._last_late)
         ahead = max(chunk.first_sample - expect, (chunk.seq - last - 1) * self._last_n)
         if ahead > limit:
             return "implausible", (
@@ -335,3 +342,9 @@ class FeaturizerNode:
     @property
     def run_id(self) -> str:
         return self._run or ""
+
+    def position(self) -> Position | None:
+        """The last chunk accepted, for a successor (None before any)."""
+        if self._run is None or self._last_seq is None or self._expect_sample is None:
+            return None
+        return Position(run_id=self._run, seq=self._last_seq, next_sample=self._expect_sample)

@@ -370,3 +370,45 @@ def test_a_stream_that_keeps_coming_is_taken_up_again(small_table) -> None:
     periods, _ = run(node, payloads)  # a replay of the same run
     assert node.counters["resyncs"] == 2
     assert sum(msg.n_periods for msg, _ in periods) > 50
+
+
+def test_a_restart_handed_its_predecessors_position_counts_only_the_outage(small_table) -> None:
+    """The node that died had taken chunks 0-3; its successor's first chunk is 7: three
+    chunks (and their samples) missed, not seven. A position of another run counts the
+    whole run, as a fresh node does."""
+    plan, table = small_table
+    payloads = raw_payloads(table, plan, n_chunks=9)
+    first = FeaturizerNode()
+    run(first, payloads[:4])
+    was = first.position()
+    assert was is not None and was.seq == 3
+    after = FeaturizerNode()
+    after.resumed = was
+    run(after, payloads[7:])
+    n = payloads[0][0].n_samples
+    assert after.counters["chunks_before_join"] == 3
+    assert after.counters["samples_before_join"] == 3 * n
+    other = FeaturizerNode()
+    other.resumed = was.model_copy(update={"run_id": "another"})
+    run(other, payloads[7:])
+    assert other.counters["chunks_before_join"] == 7
+
+
+def test_a_node_that_was_descheduled_takes_the_fresh_chunk_after_its_stale_ones(
+    small_table,
+) -> None:
+    """Stalled 5 s, the node takes the chunks it had queued (published 5 s ago), then a
+    fresh one 5 s of samples ahead, a moment later: loss, counted, not implausible."""
+    plan, table = small_table
+    payloads = raw_payloads(table, plan, n_chunks=6)
+    node = FeaturizerNode()
+    s5 = 5_000_000_000
+    for _, _, p in payloads[:3]:
+        node.process_payload(p, s5)  # published at 0, taken at 5 s
+    n = payloads[0][0].n_samples
+    jump = round(5 * FS / n)  # chunks the source published meanwhile
+    msg, arrays, _ = payloads[3]
+    fresh = msg.model_copy(update={"seq": jump, "first_sample": jump * n, "t_ns": s5})
+    node.process_payload(bytes(m.encode(fresh, arrays)), s5 + 1_000_000)
+    c = node.counters
+    assert c.get("rejected", 0) == 0 and c["gaps"] == 1, c

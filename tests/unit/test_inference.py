@@ -15,6 +15,7 @@ from afm_core.model import export
 from afm_core.model.flags import calibrate, window_features
 from afm_core.model.predictor import Predictor
 from afm_core.model.qrnn import QRNN, QRNNConfig
+from afm_core.streams import Position
 
 POINTS = 300
 F_HZ = 170e3
@@ -372,6 +373,11 @@ def test_a_node_started_mid_run_counts_what_it_never_saw(node_of) -> None:
     node.process_payload(windows_payload(0, [0], run_id="run2"), 0)
     assert node.counters["messages_before_join"] == 7
     assert node.counters["windows_in"] == 3 and node.counters.get("gaps_seq", 0) == 0
+    successor = node_of(batch=1)  # handed the position of one that took seq 0-4
+    successor.resumed = Position(run_id="run1", seq=4)
+    successor.process_payload(windows_payload(7, [700]), 0)
+    assert successor.counters["messages_before_join"] == 2
+    assert node.position() == Position(run_id="run2", seq=0)
 
 
 def test_alerts_from_windows_reset_by_a_gap_and_a_new_run(node_of) -> None:
