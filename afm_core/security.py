@@ -14,7 +14,10 @@ Zenoh's own mechanisms, written as Zenoh config files.
 | instrument.json5 | what every instrument service joins with (user ``instrument``) |
 | controller.json5 | what a controller joins with (user ``controller``) |
 
-Every file that holds a secret is mode 0600. Sessions join the router as clients on
+Every file that holds a secret is mode 0600; DIR, when it is made, 0700. An existing DIR
+that others may write to (group or world writable, /tmp's 1777 too) is refused: they
+could swap ca.pem or a client file for their own, and a chmod now would not undo what
+they may already have put there. Sessions join the router as clients on
 ``tls/HOST:PORT`` with one of the two client files (``-m client -e tls/... -c FILE``).
 
 The rules (``access_rules``), default deny:
@@ -36,6 +39,7 @@ import ipaddress
 import json
 import os
 import secrets
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -156,6 +160,20 @@ def access_rules() -> dict:
     }
 
 
+def check_private(folder: Path) -> None:
+    """ValueError, naming ``folder`` and its mode, where it exists and its group or
+    others may write to it; nothing where it does not exist yet (it is made 0700)."""
+    try:
+        mode = stat.S_IMODE(folder.stat().st_mode)
+    except FileNotFoundError:
+        return
+    if mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise ValueError(
+            f"{folder} is mode {mode:04o}: others may write to it and replace the network's "
+            f"certificates and keys; give a folder of your own (chmod 700 {folder}) or a new one"
+        )
+
+
 def _write(path: Path, text: str | bytes, secret: bool = False) -> None:
     data = text.encode() if isinstance(text, str) else text
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if secret else 0o644)
@@ -259,12 +277,14 @@ def init_secure_dir(
     and config files in ``path``. Refuses (FileExistsError) to overwrite one that exists
     unless ``force``: new passwords would lock out every machine configured with the old.
     ``seen_at``: the folder as the config files' readers will see it (a container's
-    mount point, e.g. /secure); default: ``path`` itself, absolute."""
+    mount point, e.g. /secure); default: ``path`` itself, absolute. Refuses
+    (ValueError) a folder others may write to (see the module docstring)."""
     sd = SecureDir(Path(path))
     if sd.exists() and not force:
         raise FileExistsError(f"{sd.path} already holds a secured network (force to remake it)")
     if not hosts:
         raise ValueError("the router certificate needs at least one host name or address")
+    check_private(sd.path)
     if not sd.path.exists():  # a folder given that exists keeps its mode (the files are 0600)
         sd.path.mkdir(parents=True, mode=0o700)
         os.chmod(sd.path, 0o700)  # mkdir's mode passes through the umask

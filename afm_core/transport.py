@@ -4,7 +4,9 @@ Defaults: peer mode, multicast scouting off, explicit endpoints on loopback. The
 instrument side (fpga_sim) listens on ``DEFAULT_ENDPOINT``; every other service connects
 to it (and listens on an ephemeral loopback port of its own, so the peers gossip each
 other's addresses and mesh directly). ``mode="client"`` connects to a router instead;
-``mode="router"`` is one (``afm router``, for machines without zenohd).
+``mode="router"`` is one (``afm router``, for machines without zenohd). A session that
+cannot open raises ``OpenError`` saying why in words (``EndpointInUseError``: a listen
+port taken, and by whom), where Zenoh's own error says only that it could not.
 
 Everything a recorder takes and nothing may lose goes RELIABLE with congestion control
 BLOCK: under load a publisher waits rather than drops (the default DROP loses
@@ -18,9 +20,14 @@ half the 512 KiB chunks fell back to TCP (the pool was still held by chunks in f
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import json
 import logging
+import os
+import re
+import socket
+import ssl
 import struct
 import time
 from collections.abc import Callable
@@ -51,6 +58,159 @@ def free_endpoint() -> str:
 
 #: what Zenoh raises when a session cannot open (an endpoint in use, no router to reach)
 TransportError = zenoh.ZError
+
+
+def init_zenoh_log(default: str) -> None:
+    """Zenoh's own log (its Rust side: plain lines on stdout, uncoloured unless NO_COLOR
+    is set otherwise) at ``default``, a RUST_LOG filter ("warn,zenoh_link_tls=info"),
+    unless the RUST_LOG environment variable gives one. Once a process."""
+    os.environ.setdefault("NO_COLOR", "1")  # its ANSI colours even into a file otherwise
+    zenoh.init_log_from_env_or(default)
+
+
+class OpenError(TransportError):
+    """A session that did not open, with the cause in words: Zenoh's own error names
+    none ("Unable to connect to any of [...]" whether nothing listens, the router's
+    certificate is not trusted or the password is wrong). ``retry``: whether the same
+    configuration may succeed later (nothing listened yet), rather than needing a fix."""
+
+    def __init__(self, message: str, retry: bool = False) -> None:
+        super().__init__(message)
+        self.retry = retry
+
+
+class EndpointInUseError(OpenError):
+    """A listen endpoint whose port another socket holds."""
+
+
+def port_in_use(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether a TCP listener holds ``port`` on ``host`` (so Zenoh could not listen there).
+    SO_REUSEADDR, as Zenoh's listener has: connections of a listener gone, still in
+    TIME_WAIT, do not count. Any other refusal (a port below 1024, an address not of this
+    host) is not "in use": Zenoh's listener meets it and says so itself."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            return exc.errno == errno.EADDRINUSE
+    return False
+
+
+def port_holder(port: int) -> str | None:
+    """Who listens on TCP ``port`` of this host, "pid N (command line)", from the socket's
+    inode in /proc/net/tcp{,6} and the /proc/*/fd links to it; None where it cannot be
+    seen (another user's process, no /proc)."""
+    inodes = set()
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            with open(name) as f:
+                rows = [line.split() for line in f.readlines()[1:]]
+        except OSError:
+            continue
+        inodes |= {
+            f"socket:[{r[9]}]" for r in rows if r[3] == "0A" and int(r[1][-4:], 16) == port
+        }  # 0A: TCP_LISTEN
+    if not inodes:
+        return None
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+            if not any(os.readlink(f"/proc/{pid}/fd/{fd}") in inodes for fd in fds):
+                continue
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+        return f"pid {pid} ({cmd[:200]})" if cmd else f"pid {pid}"
+    return None
+
+
+def _open_error(cfg: TransportConfig, conf: zenoh.Config, exc: zenoh.ZError) -> OpenError:
+    """What went wrong when ``zenoh.open`` failed, in words: the listen endpoint in use
+    and who holds it; for each connect endpoint, what a plain TCP connection and a TLS
+    handshake of its own to it show (``_why_not_joined``)."""
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.", "", str(exc)).strip()  # Zenoh's source lines
+    if "Address already in use" in text:
+        for ep in cfg.listen:
+            addr = _sockaddr(ep)
+            if addr and addr[1] and port_in_use(addr[1], str(addr[0])):
+                holder = port_holder(addr[1])
+                return EndpointInUseError(f"{ep} is in use" + (f" by {holder}" if holder else ""))
+        return EndpointInUseError(text)
+    if cfg.connect and "Unable to connect" in text:
+        why = [(ep, *_why_not_joined(ep, conf, cfg.config_file)) for ep in cfg.connect]
+        return OpenError(
+            "; ".join(f"cannot join {ep}: {reason}" for ep, reason, _ in why),
+            retry=any(retry for _, _, retry in why),
+        )
+    return OpenError(text)
+
+
+def _why_not_joined(
+    endpoint: str, conf: zenoh.Config, config_file: str | None, timeout: float = 2.0
+) -> tuple[str, bool]:
+    """(why a session could not join ``endpoint``, whether trying again may help), from
+    one connection of its own: nothing listening, TLS refused (the router's certificate
+    not trusted, or no TLS where the endpoint says tls/ or TLS where it says tcp/), else
+    the login (a router that refuses one says nothing to the client but a close)."""
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.split("?")[0].split("#")[0].rpartition(":")
+    host = host.strip("[]")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return "Zenoh could not connect", True
+
+    def setting(key: str):
+        try:
+            return json.loads(conf.get_json(key))
+        except (zenoh.ZError, ValueError):
+            return None
+
+    try:
+        sock = socket.create_connection((host, int(port)), timeout)
+    except ConnectionRefusedError:
+        return "nothing listens there", True
+    except TimeoutError:
+        return f"no answer in {timeout:.0f} s", True
+    except OSError as exc:
+        return f"cannot reach it ({exc.strerror or exc})", True
+    ca = setting("transport/link/tls/root_ca_certificate")
+    if proto == "tls":
+        ctx = ssl.create_default_context()  # the system's CAs too, as Zenoh's client
+        if ca:
+            ctx.load_verify_locations(ca)
+        ctx.check_hostname = setting("transport/link/tls/verify_name_on_connect") is not False
+    else:  # does a tcp/ endpoint speak TLS?
+        ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+        ctx.check_hostname, ctx.verify_mode = False, ssl.CERT_NONE
+    try:
+        with sock, ctx.wrap_socket(sock, server_hostname=host):
+            tls = True
+    except ssl.SSLCertVerificationError as exc:
+        return (
+            f"TLS refused: the router's certificate is not trusted ({exc.verify_message}): "
+            f"not signed by {ca or 'a CA this session trusts (no root_ca_certificate)'}, "
+            f"or not made for {host!r}"
+        ), False
+    except (ssl.SSLError, OSError) as exc:
+        if proto == "tls":
+            return f"TLS refused ({exc}): is it a TLS listener?", False
+        tls = False  # not TLS: a Zenoh listener that refused the session
+    if proto == "tcp" and tls:
+        return f"it is a TLS listener: join tls/{addr} with its CA (-c FILE)", False
+    user = setting("transport/auth/usrpwd/user")
+    where = f"transport/auth/usrpwd in {config_file}" if config_file else "-c FILE"
+    if not user:
+        after = "TLS handshake" if proto == "tls" else "connection"
+        return (
+            f"it refused the session after the {after}: authentication refused? It may want "
+            f"a user and password, and none is given ({where})"
+        ), False
+    return (
+        f"authentication refused: the router refused user {user!r} (wrong password, or a "
+        f"user it does not know: {where})"
+    ), False
 
 
 class TransportConfig(BaseModel):
@@ -150,7 +310,11 @@ class Session:
 
     def __init__(self, cfg: TransportConfig) -> None:
         self.config = cfg
-        self._z = zenoh.open(zenoh_config(cfg))
+        conf = zenoh_config(cfg)
+        try:
+            self._z = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            raise _open_error(cfg, conf, exc) from exc
         self._declared: list = []
 
     def __enter__(self) -> Session:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -13,7 +14,13 @@ from collections.abc import Callable
 
 from afm_core import keys
 from afm_core import messages as m
-from afm_core.transport import DEFAULT_ENDPOINT, EPHEMERAL_ENDPOINT, Session, TransportConfig
+from afm_core.transport import (
+    DEFAULT_ENDPOINT,
+    EPHEMERAL_ENDPOINT,
+    OpenError,
+    Session,
+    TransportConfig,
+)
 
 log = logging.getLogger("afm")
 
@@ -139,7 +146,9 @@ def service_cli(
     """Every service's ``cli()``: parse ``argv``, set up logging, ``build`` the settings
     from the flags and the transport; a refused configuration (``refused``) is printed
     and exits 2, which ``afm up`` does not restart; else ``run(args, settings,
-    transport)``."""
+    transport)``. A session that cannot open (its listen endpoint taken, a login
+    refused, nothing to join) is one line too: exit 1 where trying again may help
+    (nothing listened yet), else 2."""
     args = parser.parse_args(argv)
     setup_logging(args.log_level)
     try:
@@ -148,7 +157,11 @@ def service_cli(
     except refused as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
-    return run(args, settings, transport)
+    try:
+        return run(args, settings, transport)
+    except OpenError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 1 if exc.retry else 2
 
 
 def setup_logging(level: str) -> None:
@@ -178,7 +191,8 @@ class Stopper:
 
 
 class StatusBeat:
-    """Publishes the service's Status once a second from its own thread."""
+    """Publishes the service's Status once a second from its own thread. Its gauges
+    carry the process id (``pid``): ``afm up`` shows only its own children's."""
 
     def __init__(
         self,
@@ -230,7 +244,7 @@ class StatusBeat:
             uptime_s=now - self._t0,
             counters=counts,
             rates=rates,
-            gauges=self._gauges(),
+            gauges={**self._gauges(), "pid": float(os.getpid())},
         )
         self._seq += 1
         self._pub.put(m.encode(msg))

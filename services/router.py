@@ -9,22 +9,47 @@ does the same job. It listens on ``-l`` (repeatable), may connect to other route
 ``-e``, logs every session that comes and goes, and publishes its Status once a second
 on ``afm/<instrument>/status/router`` with the connected sessions as gauges.
 SIGINT/SIGTERM: close the session, exit 0.
+
+Zenoh's own log goes to stderr with the router's, at a filter set by ``--log-level``
+(``ZENOH_LOG``; the RUST_LOG environment variable overrides it): at the default, INFO,
+it shows every refused session and why (Zenoh tells the refused client nothing but a
+close; its ``OpenError`` guesses the cause from its own side). A listen endpoint
+already in use is one line naming who holds it, and exit 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections import Counter
 
 from afm_core import keys
-from afm_core.transport import DEFAULT_ENDPOINT, Session, TransportConfig, TransportError
+from afm_core.transport import (
+    DEFAULT_ENDPOINT,
+    OpenError,
+    Session,
+    TransportConfig,
+    TransportError,
+    init_zenoh_log,
+)
 from services._runner import StatusBeat, Stopper, add_common_args, setup_logging
 
 log = logging.getLogger("afm.router")
 SERVICE = "router"
 KINDS = ("client", "peer", "router")
+#: Zenoh's log filter by --log-level. Refusals are Zenoh's WARN for TLS ("received fatal
+#: alert: UnknownCA": the client does not trust the certificate; "corrupt message": not
+#: TLS) and DEBUG of the accepting side for the login ("UsrPwd extension - Recv OpenSyn.
+#: Invalid password", "... Expected extension": no user given), which also says
+#: "New transport link accepted" once a session; WARNING leaves those out.
+ZENOH_LOG = {
+    "DEBUG": "info,zenoh_transport::unicast::establishment=debug",
+    "INFO": "warn,zenoh_transport::unicast::establishment::accept=debug",
+    "WARNING": "warn",
+    "ERROR": "error",
+}
 
 
 class SessionWatch:
@@ -50,10 +75,20 @@ class SessionWatch:
         return out
 
 
-def main(transport: TransportConfig, instrument: str, interval: float = 1.0) -> int:
+def main(
+    transport: TransportConfig,
+    instrument: str,
+    interval: float = 1.0,
+    zenoh_log: str | None = None,
+) -> int:
+    """Route until SIGINT/SIGTERM; ``zenoh_log``: Zenoh's own log filter (``ZENOH_LOG``),
+    set once the session is open (a listener refused is our one line, not Zenoh's WARN
+    as well)."""
     stopper = Stopper()
     watch = SessionWatch()
     with Session(transport) as session:
+        if zenoh_log:
+            init_zenoh_log(zenoh_log)
         log.info("router %s listening on %s", session.zid, ", ".join(transport.listen))
         with StatusBeat(
             session,
@@ -124,9 +159,16 @@ def cli(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"router: error: {exc}", file=sys.stderr)
         return 2
+    # Zenoh's logger writes to stdout: there it would land among `afm up`'s status lines,
+    # and the router prints nothing else; one stream, stderr, holds both logs
+    sys.stdout.flush()
+    os.dup2(2, 1)
     try:
-        return main(transport, args.instrument)
-    except TransportError as exc:  # the endpoint is refused (in use, bad address)
+        return main(transport, args.instrument, zenoh_log=ZENOH_LOG[args.log_level])
+    except OpenError as exc:  # the endpoint in use (and who holds it), a bad address
+        print(f"router: error: {exc}", file=sys.stderr)
+        return 1 if exc.retry else 2
+    except TransportError as exc:  # its -c file refused
         print(f"router: error: {exc}", file=sys.stderr)
         return 1
 

@@ -7,24 +7,32 @@ messages, restarts a child that dies (with backoff, counted and reported), and o
 or SIGTERM stops every child and exits 0. A child that keeps failing ends it with exit
 status 1: one that exits 2 (its configuration is wrong: restarting cannot help), or one
 restarted more than ``--max-restarts`` times within ``--restart-window`` seconds.
+
+Its children die with it, however it dies (``kill -9`` included: on Linux the kernel
+sends each SIGTERM when ``afm up`` goes), so none is left holding the port. A port
+already in use is refused at start (exit 2, naming what holds it), and the status line
+counts only its own children's status (the ``pid`` of their beats).
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
+import os
 import signal
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.security import SecureDir, init_secure_dir
-from afm_core.transport import DEFAULT_PORT, Session, TransportConfig
+from afm_core.transport import DEFAULT_PORT, Session, TransportConfig, port_holder, port_in_use
 from services._runner import Stopper, setup_logging
 
 log = logging.getLogger("afm.up")
@@ -34,6 +42,36 @@ BACKOFF_S = (1.0, 2.0, 5.0, 10.0)
 EXIT_CONFIG = 2
 #: --duration gives up this long after it would have ended if the run never starts
 STARTUP_LIMIT_S = 120.0
+
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent() -> Callable[[], None] | None:
+    """A ``preexec_fn`` that has the kernel send the child SIGTERM when this process dies,
+    however it dies (``kill -9`` too: no handler of ours runs then): Linux's parent-death
+    signal. None where there is none (not Linux, no prctl): the children outlive a
+    killed ``afm up`` there. The kernel sends it when the *thread* that forked the child
+    ends, so children are started from the main thread only (``main``'s loop).
+
+    prctl is looked up here, in the parent: the child, forked from a process with Zenoh's
+    threads running, only calls it and compares two numbers before its exec."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    prctl.restype = ctypes.c_int
+    parent, sig = os.getpid(), int(signal.SIGTERM)
+
+    def preexec() -> None:
+        prctl(PR_SET_PDEATHSIG, sig, 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before the prctl: no signal will come
+            os._exit(1)
+
+    return preexec
 
 
 @dataclass
@@ -50,7 +88,11 @@ class Child:
     failed: str | None = None  # why it is given up on
 
     def start(self) -> None:
-        self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL)
+        """Start the process; it dies with this one (``die_with_parent``): call it from
+        the main thread."""
+        self.proc = subprocess.Popen(
+            self.argv, stdin=subprocess.DEVNULL, preexec_fn=die_with_parent()
+        )
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
     def poll(self, now: float, max_restarts: int = 5, window_s: float = 60.0) -> None:
@@ -179,11 +221,20 @@ def default_model_exists() -> bool:
 
 
 class StatusLine:
-    """The latest Status of every service, summarised on one line."""
+    """The latest Status of every service, summarised on one line. Once ``keep_only`` is
+    given the children's process ids, a Status whose ``pid`` gauge is not one of them is
+    left out (logged once a sender): another pipeline on the same network, or an orphan
+    of an ``afm up`` killed where its children could not die with it."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.latest: dict[str, m.Status] = {}
+        self.pids: set[int] | None = None  # None: every sender's
+        self.foreign: set[tuple[str, float | None]] = set()  # the senders left out
+
+    def keep_only(self, pids: set[int]) -> None:
+        with self.lock:
+            self.pids = set(pids)
 
     def on_status(self, key: str, payload: bytes) -> None:
         try:
@@ -191,6 +242,12 @@ class StatusLine:
         except m.MessageError:
             return
         with self.lock:
+            pid = st.gauges.get("pid")
+            if self.pids is not None and pid not in self.pids:
+                if (st.service, pid) not in self.foreign:
+                    self.foreign.add((st.service, pid))
+                    log.warning("left out the status of a %s not ours (pid %s)", st.service, pid)
+                return
             self.latest[st.service] = st
 
     def running(self) -> bool:
@@ -232,6 +289,13 @@ class StatusLine:
 
 
 def main(args: argparse.Namespace) -> int:
+    if port_in_use(args.port):
+        holder = port_holder(args.port)
+        print(
+            f"afm up: error: port {args.port} is in use" + (f" by {holder}" if holder else ""),
+            file=sys.stderr,
+        )
+        return 2
     stopper = Stopper()
     kids = children(args)
     for k in kids:
@@ -244,6 +308,7 @@ def main(args: argparse.Namespace) -> int:
     failed: list[Child] = []
     t0 = time.monotonic()
     running_since: float | None = None  # --duration counts from the run's start
+    status.keep_only({k.proc.pid for k in kids if k.proc is not None})
     with Session(own_transport(args)) as session:
         session.subscribe(keys.key(args.instrument, "status/*"), status.on_status)
         while not stopper.stopped:
@@ -257,6 +322,7 @@ def main(args: argparse.Namespace) -> int:
                 break
             for k in kids:
                 k.poll(now, args.max_restarts, args.restart_window)
+            status.keep_only({k.proc.pid for k in kids if k.proc is not None})
             failed = [k for k in kids if k.failed]
             if failed:
                 break

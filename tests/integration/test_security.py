@@ -4,7 +4,8 @@ Allowed and denied paths, each proved on a live router with the files `afm secur
 writes: the instrument identity does everything on afm/**; the controller receives alerts
 and status and may ask the read-only state, nothing else, and what it publishes or asks
 otherwise reaches nobody; a session without the CA, without a user, or with a wrong
-password is refused.
+password is refused, and told why (Zenoh itself says only "Unable to connect"); the
+router logs each refusal at its default level.
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ import pytest
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.security import init_secure_dir
-from afm_core.transport import Session, TransportConfig, TransportError, free_endpoint
-from tests.helpers import poll
+from afm_core.transport import OpenError, Session, TransportConfig, TransportError, free_endpoint
+from tests.helpers import log_of, poll, spawn
 
 INSTRUMENT = "sim0"
 
@@ -164,19 +165,111 @@ def test_sessions_without_the_right_credentials_are_refused(secured, tmp_path) -
     def no_ca(c):
         del c["transport"]["link"]
 
+    # each refusal, and the cause its error names
     refused = {
-        "no user": _variant(sd, tmp_path, "no-user", no_user),
-        "wrong password": _variant(sd, tmp_path, "wrong", wrong_password),
-        "unknown user": _variant(sd, tmp_path, "unknown", unknown_user),
-        "the CA not trusted": _variant(sd, tmp_path, "no-ca", no_ca),
+        "no user": (_variant(sd, tmp_path, "no-user", no_user), "none is given"),
+        "wrong password": (
+            _variant(sd, tmp_path, "wrong", wrong_password),
+            "authentication refused: the router refused user 'controller'",
+        ),
+        "unknown user": (
+            _variant(sd, tmp_path, "unknown", unknown_user),
+            "authentication refused: the router refused user 'mallory'",
+        ),
+        "the CA not trusted": (
+            _variant(sd, tmp_path, "no-ca", no_ca),
+            "TLS refused: the router's certificate is not trusted",
+        ),
     }
-    for why, cfg in refused.items():
-        with pytest.raises(TransportError):
+    for why, (cfg, said) in refused.items():
+        with pytest.raises(OpenError) as exc:
             client(cfg)
             pytest.fail(f"a session with {why} was let in")
-    with pytest.raises(TransportError):  # plain tcp to the TLS port: no handshake
+        assert str(exc.value).startswith(f"cannot join tls/localhost:{port}: "), exc.value
+        assert said in str(exc.value) and not exc.value.retry, (why, str(exc.value))
+        assert isinstance(exc.value, TransportError)  # what callers caught before
+    with pytest.raises(OpenError, match="it is a TLS listener: join tls/"):  # plain tcp
         client(None, f"tcp/127.0.0.1:{port}")
     assert client(sd.client_config("controller")).zid  # the real file still works
+
+
+def test_a_session_with_nothing_to_join_says_so_and_may_retry(tmp_path) -> None:
+    sd = init_secure_dir(tmp_path / "net")
+    ep = f"tls/localhost:{free_endpoint().rsplit(':', 1)[1]}"
+    cfg = TransportConfig(
+        mode="client", connect=[ep], config_file=str(sd.client_config("controller"))
+    )
+    with pytest.raises(OpenError) as exc:
+        Session(cfg)
+    assert str(exc.value) == f"cannot join {ep}: nothing listens there" and exc.value.retry
+
+
+def test_a_service_refused_its_login_says_why_in_one_line(secured, tmp_path) -> None:
+    """The client's side of a refused login: one line naming the endpoint and the
+    cause, exit 2 (a configuration: `afm up` does not restart it), no traceback."""
+    sd, port, _ = secured
+
+    def wrong_password(c):
+        c["transport"]["auth"]["usrpwd"]["password"] = "not-the-password"
+
+    cfg = _variant(sd, tmp_path, "wrong", wrong_password)
+    ep = f"tls/localhost:{port}"
+    out = subprocess.run(
+        [sys.executable, "-m", "services.alerts", "-m", "client", "-e", ep, "-c", str(cfg)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.splitlines() == [
+        f"alerts: error: cannot join {ep}: authentication refused: the router refused user "
+        f"'controller' (wrong password, or a user it does not know: transport/auth/usrpwd "
+        f"in {cfg})"
+    ], out.stderr
+
+
+def test_router_logs_refused_sessions_at_its_default_level(tmp_path) -> None:
+    """`afm router` at its default level (INFO) logs each refused session: Zenoh says
+    so only in its own log (a wrong password at DEBUG), which was off."""
+    sd = init_secure_dir(tmp_path / "net")
+    port = int(free_endpoint().rsplit(":", 1)[1])
+    listen = ["-l", f"tls/127.0.0.1:{port}", "-c", str(sd.router_config)]
+    router = spawn(
+        [sys.executable, "-m", "services.router", *listen],
+        stdout=subprocess.DEVNULL,  # Zenoh's log goes with the router's own, to stderr
+    )
+    try:
+        assert poll(lambda: "listening on" in log_of(router), 60), log_of(router)
+
+        def wrong_password(c):
+            c["transport"]["auth"]["usrpwd"]["password"] = "not-the-password"
+
+        def no_ca(c):
+            del c["transport"]["link"]
+
+        seen = {
+            "Invalid password": _variant(sd, tmp_path, "wrong", wrong_password),
+            "UnknownCA": _variant(sd, tmp_path, "no-ca", no_ca),
+        }
+        for said, cfg in seen.items():
+            with pytest.raises(OpenError):
+                Session(
+                    TransportConfig(
+                        mode="client", connect=[f"tls/localhost:{port}"], config_file=str(cfg)
+                    )
+                )
+            assert poll(lambda said=said: said in log_of(router), 10), (
+                f"the router did not log {said!r} in 10 s: {log_of(router)[-2000:]}"
+            )
+    finally:
+        router.send_signal(signal.SIGINT)
+        try:
+            router.wait(30)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            router.wait()
+    assert router.returncode == 0, log_of(router)[-2000:]
+    assert "Traceback" not in log_of(router)
 
 
 @pytest.mark.slow

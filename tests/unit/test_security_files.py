@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import re
 import stat
+import subprocess
+import sys
 
 import pytest
 
@@ -94,3 +98,32 @@ def test_router_config_is_one_zenoh_accepts(tmp_path) -> None:
         )
     with pytest.raises(ValueError):
         SecureDir(sd.path).client_config("admin")
+
+
+@pytest.mark.parametrize("mode", [0o777, 0o1777, 0o770], ids=lambda m: f"{m:04o}")
+def test_init_refuses_a_folder_others_may_write_to(tmp_path, mode) -> None:
+    """An existing folder writable by its group or by anyone (before: left 0777,
+    silently) is refused before anything is written into it, and left as it was."""
+    d = tmp_path / "shared"
+    d.mkdir()
+    os.chmod(d, mode)
+    with pytest.raises(ValueError, match=re.escape(f"{d} is mode {mode:04o}: others may write")):
+        init_secure_dir(d)
+    assert list(d.iterdir()) == [] and stat.S_IMODE(d.stat().st_mode) == mode
+    os.chmod(d, 0o755)  # readable by others is fine: the secrets in it are 0600
+    assert init_secure_dir(d).exists()
+
+
+def test_secure_init_in_a_world_writable_folder_exits_2_in_one_line(tmp_path) -> None:
+    d = tmp_path / "shared"
+    d.mkdir()
+    os.chmod(d, 0o777)
+    out = subprocess.run(
+        [sys.executable, "-m", "afm_core.cli", "secure", "init", str(d)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2, out.stderr
+    assert len(out.stderr.splitlines()) == 1 and f"{d} is mode 0777" in out.stderr, out.stderr
+    assert list(d.iterdir()) == []
