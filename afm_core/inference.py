@@ -29,9 +29,10 @@ samples no longer match the period count at the drive frequency).
 
 A message is never configuration. One whose seq or periods step back within a run, or
 jump further ahead than the drive frequency allows since the last accepted one
-(``implausible``), is rejected and moves no high-water mark: one forged message cannot
-freeze the stream. A stream of them that keeps arriving, each after the one before, is a
-restarted featurizer (its seq and periods count from 0 again): after
+(``implausible``), or that another featurizer made (``producer_change``), is rejected
+and moves no high-water mark: one forged message cannot freeze the stream. A stream of
+them that keeps arriving, each after the one before, is a restarted featurizer (a new
+producer, its seq and periods counting from 0 again): after
 :data:`afm_core.streams.RESYNC_AFTER` messages it is taken up (``resyncs``,
 ``upstream_restarts``, with the outage in raw samples), then the same reset as a gap.
 """
@@ -316,6 +317,7 @@ class InferenceNode:
         self._last_done: Window | None = None  # last analysed window
         self._last_forecast: tuple[int, np.ndarray] | None = None  # (period it is of, u)
         self._thin = 1  # of the last accepted windows message
+        self._producer = ""  # the featurizer that feeds this run ("": not known yet)
         self._resync = Resync()
 
     def _reject(self, reason: str, detail: str) -> list[Output]:
@@ -382,7 +384,7 @@ class InferenceNode:
             # believed; a stream of them, each after the one before, is a restarted
             # featurizer (its seq and periods count from 0 again; its first messages can
             # go before it has learnt of this subscriber, so it may start past 0)
-            if not self._resync.offer(msg.seq, msg.run_id):
+            if not self._resync.offer(msg.seq, (msg.run_id, msg.producer)):
                 return self._reject(*refused)
             restarted = True
             self.counters["resyncs"] += 1
@@ -392,6 +394,7 @@ class InferenceNode:
         if gap:
             self.counters["gaps_seq"] += 1
         self._thin = msg.thin
+        self._producer = msg.producer or self._producer
         self._last_msg_seq = msg.seq
         for i in range(msg.n_windows):
             win = Window(
@@ -421,6 +424,10 @@ class InferenceNode:
         periods go back, or jump further ahead than the drive frequency allows in the time
         since (:func:`afm_core.streams.jump_limit`). (reason, detail), or None."""
         last, last_seq = self._last_in, self._last_msg_seq
+        if self._producer and msg.producer and msg.producer != self._producer:
+            return "producer_change", (
+                f"windows of featurizer {msg.producer!r} in a run fed by {self._producer!r}"
+            )
         if last_seq is not None and msg.seq <= last_seq:
             return "out_of_order", f"seq {msg.seq} after {last_seq}"
         if last is None:

@@ -294,6 +294,14 @@ class PeriodScalars(BinaryMessage):
     source_t_ns: Annotated[
         int, _f("Publish time of that raw chunk, ns since the Unix epoch (0: unknown)", ge=0)
     ] = 0
+    producer: Annotated[
+        str,
+        _f(
+            "Which featurizer process made it (new at each start; seq and period_index "
+            "count per producer); empty: unknown",
+            max_length=64,
+        ),
+    ] = ""
     n_periods: Annotated[int, _f("Periods in this message", ge=0)]
     sample_rate_hz: Annotated[float, _f("Sample rate of the source, Hz", gt=0)]
     harmonic_orders: Annotated[list[int], _f("Orders of harmonics_nm's columns")]
@@ -327,6 +335,14 @@ class PeriodWindows(BinaryMessage):
     source_t_ns: Annotated[
         int, _f("Publish time of that raw chunk, ns since the Unix epoch (0: unknown)", ge=0)
     ] = 0
+    producer: Annotated[
+        str,
+        _f(
+            "Which featurizer process made it (new at each start; seq and period_index "
+            "count per producer); empty: unknown",
+            max_length=64,
+        ),
+    ] = ""
     n_windows: Annotated[int, _f("Windows in this message", ge=0)]
     points_per_period: Annotated[int, _f("Points per window", gt=0)]
     thin: Annotated[int, _f("One window every `thin` periods (period_index % thin == 0)", ge=1)]

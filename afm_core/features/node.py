@@ -20,6 +20,7 @@ after :data:`afm_core.streams.RESYNC_AFTER` chunks (``resyncs``).
 from __future__ import annotations
 
 import math
+import uuid
 from collections import Counter
 from collections.abc import Callable
 from typing import Annotated
@@ -74,8 +75,12 @@ class FeaturizerNode:
         self,
         config: FeaturizerConfig | None = None,
         on_reject: Callable[[str, str], None] | None = None,
+        producer: str | None = None,
     ) -> None:
         self.config = c = config or FeaturizerConfig()
+        #: this node's name in its messages: a consumer tells a restarted featurizer
+        #: (whose seq and periods count from 0 again) from loss by it
+        self.producer = producer if producer is not None else uuid.uuid4().hex[:12]
         self.counters: Counter[str] = Counter()
         self.on_reject = on_reject or (lambda reason, detail: None)
         self.ring = RingBuffer(c.capacity, dtype=np.int16)  # ADC counts
@@ -337,6 +342,7 @@ class FeaturizerNode:
             t_ns=t_ns,
             source_seq=chunk.seq,
             source_t_ns=chunk.t_ns,
+            producer=self.producer,
         )
 
     @property

@@ -93,7 +93,6 @@ def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
     )
     services = ("recorder", "fpga_sim", "featurizer", "inference")
     watch = None
-    outage_not_counted = ""
     try:
         watch = Watch(port)
         watch.until(lambda w: set(services) <= set(w.status), 180, "every service up")
@@ -101,6 +100,11 @@ def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
 
         for name in ("inference", "fpga_sim", "featurizer", "recorder"):
             watch.until(lambda w, n=name: w.status[n].uptime_s > 3, 60, f"{name} settled")
+            watch.until(  # inference has seen this run's windows (after fpga_sim's restart)
+                lambda w: w.status["inference"].run_id == w.status["fpga_sim"].run_id,
+                60,
+                "inference on the current run",
+            )
             before = dict(watch.count)
             os.kill(pid_of(name, port), signal.SIGKILL)
             watch.until(lambda w, n=name: w.restarts[n] == 1, 120, f"{name} back")
@@ -115,23 +119,18 @@ def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
                     "inference's outage counted",
                 )
             if name == "featurizer":  # the raw it missed: an outage counted at inference
-                try:
-                    watch.until(
-                        lambda w: (
-                            w.counter("inference", "upstream_restarts") == 1
-                            and w.counter("inference", "upstream_outage_samples") > 0
-                        ),
-                        60,
-                        "the featurizer's outage counted at inference",
-                    )
-                except AssertionError as exc:
-                    # Open: since raw stopped waiting for its consumers, a restarted
-                    # featurizer's windows often never show inference a step back in seq
-                    # (3 runs of 4 here). Reported as an expected failure at the end, after
-                    # every other check of this test has run.
-                    outage_not_counted = str(exc)[:2000]
-                assert watch.counter("inference", "out_of_order") == 0
+                watch.until(
+                    lambda w: (
+                        w.counter("inference", "upstream_restarts") == 1
+                        and w.counter("inference", "upstream_outage_samples") > 0
+                    ),
+                    60,
+                    "the featurizer's outage counted at inference",
+                )
                 assert watch.counter("featurizer", "chunks_before_join") > 0
+            # a real stream, however late and lossy, is never taken for a forged one
+            for service in ("featurizer", "inference"):
+                assert watch.counter(service, "rejected_implausible") == 0, service
             if name == "recorder":  # the new one finished the file the killed one tore
                 watch.until(
                     lambda w: w.counter("recorder", "files_recovered") == 1,
@@ -168,5 +167,3 @@ def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
     assert all(s["complete"] for s in summaries), [(s["file"], s["stopped"]) for s in summaries]
     recovered = [s for s in summaries if s["library"].startswith("modewatch-recover")]
     assert len(recovered) == 1 and recovered[0]["messages"] > 0
-    if outage_not_counted:
-        pytest.xfail(outage_not_counted)

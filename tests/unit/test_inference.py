@@ -90,6 +90,7 @@ def windows_payload(
     start_sample=None,
     windows=None,
     freq=F_HZ,
+    producer: str = "",
 ) -> bytes:
     """A PeriodWindows payload of periods ``period_index`` (periods of FS / F_HZ samples)."""
     index = np.asarray(period_index, np.int64)
@@ -109,6 +110,7 @@ def windows_payload(
         points_per_period=points,
         thin=10,
         derivative="test",
+        producer=producer,
     )
     return bytes(
         m.encode(
@@ -338,6 +340,35 @@ def test_a_featurizer_restart_within_a_run_is_taken_up_as_a_counted_gap(node_of)
     transitions = [(a.transition, a.cause) for a in alerts if a.mode == 2]
     assert transitions == [("onset", "debounced"), ("clear", "gap"), ("onset", "debounced")]
     assert node.counters.get("messages_before_join", 0) == 0
+
+
+def test_a_new_featurizer_ahead_of_the_old_one_is_a_restart_not_a_gap(node_of) -> None:
+    """A restarted featurizer whose first windows to arrive are already past the old
+    one's seq and periods (its first ones went before it had a route to inference): its
+    new producer name says it restarted; taken up after RESYNC_AFTER, counted."""
+    from afm_core.streams import RESYNC_AFTER
+
+    node = node_of(batch=1)
+    per = FS / F_HZ
+    for i in range(5):
+        node.process_payload(
+            windows_payload(i, [10 * i], start_sample=[10 * i * per], producer="a"), 0
+        )
+    outage = 2 * FS
+    for i in range(10):  # seq 500.., periods 1000..: all ahead of the old one's
+        p = 1000 + 10 * i
+        node.process_payload(
+            windows_payload(
+                500 + i, [p], start_sample=[40 * per + outage + 10 * i * per], producer="b"
+            ),
+            0,
+        )
+    c = node.counters
+    assert c["rejected_producer_change"] == RESYNC_AFTER - 1, c
+    assert c["upstream_restarts"] == 1 and c["upstream_outage_samples"] >= outage
+    assert c.get("gaps_seq", 0) == 0
+    assert node.process_payload(windows_payload(6, [60], producer="a"), 0) == []  # the old one
+    assert c["rejected_producer_change"] == RESYNC_AFTER
 
 
 def test_one_forged_message_neither_freezes_the_modes_nor_resets_them(node_of) -> None:
