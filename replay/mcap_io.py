@@ -24,12 +24,18 @@ written with ``os.writev`` straight from the received payloads. Every chunk goes
 file descriptor as soon as it closes (no user-space buffer), so a SIGKILL loses at most
 the chunks still open: at most ``chunk_bytes`` or ``max_chunk_s`` of each kind.
 ``recover`` salvages every complete record of a file without a footer.
+
+A write error (a full disk) leaves a file that is still whole up to its last complete
+record: each ``os.writev`` of records either reaches the file or does not count (``pos``
+moves only past whole records, a chunk and its message index go in one write), so
+``McapFile.salvage`` cuts off a torn write and finishes the file with what it holds.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fnmatch
+import itertools
 import json
 import os
 import struct
@@ -67,6 +73,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from afm_core import keys
 from afm_core import messages as m
+from afm_core.streams import RESYNC_AFTER
 
 Compression = Literal["none", "lz4", "zstd"]
 COMPRESSIONS: tuple[str, ...] = ("none", "lz4", "zstd")
@@ -207,7 +214,9 @@ class McapFile:
     ``add_message``; high level: ``write(topic, payload, log_time_ns)``.
 
     ``flushed_messages`` / ``flushed_bytes`` count what has reached the file (closed
-    chunks); messages in open chunks are ``pending_messages``.
+    chunks); messages in open chunks are ``pending_messages``. A file whose first
+    record cannot be written is removed (the constructor raises): a write error never
+    leaves an empty file behind.
     """
 
     def __init__(
@@ -221,6 +230,7 @@ class McapFile:
         self.policies = {**DEFAULT_POLICIES, **(policies or {})}
         self.fsync_on_close = fsync_on_close
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._fd_open = True
         self.pos = 0
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
@@ -237,13 +247,22 @@ class McapFile:
         self.flushed_messages = 0
         self.chunk_count = 0
         self.closed = False
+        self.finished = False  # its footer is written
         from mcap import __version__
 
         lib = f"{library} mcap-python/{__version__}".strip()
-        self._write_records(MAGIC, Header(profile=PROFILE, library=lib))
+        try:
+            self._write_records(MAGIC, Header(profile=PROFILE, library=lib))
+        except OSError:
+            self.discard()
+            raise
 
     # -- plumbing
     def _write(self, pieces: list) -> None:
+        """Write ``pieces`` (whole records) at ``pos``. ``pos`` moves only once all of them
+        are written: after an OSError it still marks the end of the last whole record,
+        where ``salvage`` cuts the file."""
+        written = 0
         for i in range(0, len(pieces), _IOV_MAX):
             batch = pieces[i : i + _IOV_MAX]
             want = sum(len(p) for p in batch)
@@ -252,7 +271,8 @@ class McapFile:
                 rest = memoryview(b"".join(bytes(p) for p in batch))[done:]
                 while rest:
                     rest = rest[os.write(self._fd, rest) :]
-            self.pos += want
+            written += want
+        self.pos += written
 
     def _write_records(self, *records) -> None:
         rb = RecordBuilder()
@@ -378,18 +398,19 @@ class McapFile:
             Opcode.CHUNK, length, chunk.start, chunk.end, chunk.size, chunk.crc
         ) + struct.pack(f"<I{len(comp)}sQ", len(comp), comp, body_len)
         start = self.pos
-        self._write([head, *body])
-        # the chunk is in the file: recoverable from here on, even if its index is not
-        self.flushed_messages += chunk.messages
-        self.chunk_count += 1
-        self._chunks[kind] = _OpenChunk()
-        index_start = self.pos
+        index_start = start + len(head) + body_len
         rb = RecordBuilder()
         offsets = {}
         for cid, entries in chunk.index.items():
             offsets[cid] = index_start + rb.count
             MessageIndex(channel_id=cid, records=entries).write(rb)
-        self._write([rb.end()])
+        index = rb.end()
+        # the chunk and its index in one write: both are in the file, or neither counts
+        # (the chunk stays open, its messages pending) and salvage cuts what was written
+        self._write([head, *body, index])
+        self.flushed_messages += chunk.messages
+        self.chunk_count += 1
+        self._chunks[kind] = _OpenChunk()
         self._chunk_indexes.append(
             ChunkIndex(
                 message_start_time=chunk.start,
@@ -397,7 +418,7 @@ class McapFile:
                 chunk_start_offset=start,
                 chunk_length=index_start - start,
                 message_index_offsets=offsets,
-                message_index_length=self.pos - index_start,
+                message_index_length=len(index),
                 compression=label,
                 compressed_size=body_len,
                 uncompressed_size=chunk.size,
@@ -411,6 +432,15 @@ class McapFile:
         if self.closed:
             return None
         self.flush()
+        data_end = self.pos
+        try:
+            return self._finish(background_sync)
+        except OSError:
+            if not self.finished:  # no footer: the end of the data is where salvage cuts
+                self.pos = data_end
+            raise
+
+    def _finish(self, background_sync: bool) -> threading.Thread | None:
         self._write_records(DataEnd(data_section_crc=0))
         summary_start = self.pos
         sb = RecordBuilder()
@@ -449,7 +479,7 @@ class McapFile:
         rb = RecordBuilder()
         Footer(summary_start, offsets_start, crc).write(rb)
         self._write([summary, rb.end(), MAGIC])
-        self.closed = True
+        self.closed = self.finished = True
         if background_sync:
             t = threading.Thread(target=self._sync_and_close, name="mcap-fsync", daemon=True)
             t.start()
@@ -462,14 +492,56 @@ class McapFile:
             if self.fsync_on_close:
                 os.fsync(self._fd)
         finally:
-            os.close(self._fd)
+            self._close_fd()
 
-    def abandon(self) -> None:
-        """Close the descriptor without a footer (after a write error); ``recover`` it."""
-        if not self.closed:
-            self.closed = True
+    def _close_fd(self) -> None:
+        if self._fd_open:
+            self._fd_open = False
             with contextlib.suppress(OSError):
                 os.close(self._fd)
+
+    def abandon(self) -> None:
+        """Close the descriptor without a footer; ``recover`` the file."""
+        if not self.closed:
+            self.closed = True
+            self._close_fd()
+
+    def discard(self) -> None:
+        """Close the descriptor and remove the file."""
+        self.abandon()
+        with contextlib.suppress(OSError):
+            self.path.unlink()
+
+    def salvage(self) -> bool:
+        """After a write error: keep what reached the file and finish it if the disk still
+        takes a summary and footer (a few KiB, often there once the torn write is cut).
+
+        The open chunks are dropped: their messages (``pending_messages`` before the call)
+        are lost, and the statistics count only what is in the file. The file is cut back
+        to its last whole record, then closed as usual. True if it is finished; False if
+        even that failed: it then ends at a whole record without a footer (``recover``
+        reads all of it)."""
+        if self.closed:
+            return self.finished
+        for chunk in self._chunks.values():
+            self.messages -= chunk.messages
+            for cid, entries in chunk.index.items():
+                self._channel_counts[cid] -= len(entries)
+        self._chunks = {k: _OpenChunk() for k in self.policies}
+        self.first_log_ns = min((c.message_start_time for c in self._chunk_indexes), default=None)
+        self.last_log_ns = max((c.message_end_time for c in self._chunk_indexes), default=0)
+        try:
+            os.ftruncate(self._fd, self.pos)
+            os.lseek(self._fd, self.pos, os.SEEK_SET)  # a failed write moved the offset
+            self.close()
+            return True
+        except OSError:
+            if self.finished:  # the footer is written; its fsync failed
+                return True
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, self.pos)
+            self.abandon()
+            return False
 
 
 @dataclass(frozen=True)
@@ -480,9 +552,17 @@ class RotationPolicy:
     max_seconds: float = 0.0
 
 
+ABANDONED_SUFFIX = ".abandoned.mcap"
+
+
 class Recording:
     """A directory of MCAP files ``<prefix>-<UTC time>-<nnn>.mcap``, rotated by size or
-    duration; every file opens with the ``modewatch`` metadata record given here."""
+    duration; every file opens with the ``modewatch`` metadata record given here.
+
+    ``paths``: the files written, each finished (or, while open, being written).
+    ``abandoned``: files given up after a write error that could not be finished,
+    renamed ``*.abandoned.mcap``: whole records without a footer (``fail``).
+    """
 
     def __init__(
         self,
@@ -499,6 +579,7 @@ class Recording:
         self.policies, self.rotation, self.library = policies, rotation, library
         self.file: McapFile | None = None
         self.paths: list[Path] = []
+        self.abandoned: list[Path] = []
         self._done_messages = 0
         self._done_bytes = 0
         self._opened = 0.0
@@ -512,13 +593,18 @@ class Recording:
         while path.exists():  # a recorder restarted within the second: never overwrite
             path = path.with_name(f"{self.prefix}-{stamp}-{len(self.paths):03d}.{n}.mcap")
             n += 1
-        self.file = McapFile(path, self.policies, self.library)
-        self.file.add_metadata("modewatch", {**self.metadata, "file_index": str(len(self.paths))})
-        for name, data in self._extra_metadata:
-            self.file.add_metadata(name, data)
+        f = McapFile(path, self.policies, self.library)  # an OSError here leaves no file
+        try:
+            f.add_metadata("modewatch", {**self.metadata, "file_index": str(len(self.paths))})
+            for name, data in self._extra_metadata:
+                f.add_metadata(name, data)
+        except OSError:
+            f.discard()  # a file without its modewatch record is not one of ours
+            raise
+        self.file = f
         self.paths.append(path)
         self._opened = time.monotonic()
-        return self.file
+        return f
 
     def write(self, topic: str, payload, log_time_ns: int, info: Peek | None = None) -> None:
         f = self.file or self._open()
@@ -561,16 +647,36 @@ class Recording:
             self._done_bytes += self.file.flushed_bytes
             self.file = None
 
-    def abandon(self) -> int:
+    def fail(self) -> int:
         """Give the current file up after a write error; returns the messages it still held
-        in open chunks (lost). The file keeps what was flushed (``recover`` it)."""
-        if self.file is None:
+        in open chunks (lost). What reached the file is kept and finished if the disk
+        takes a footer (``McapFile.salvage``): then it stays in ``paths``. A file that
+        holds no message is removed, whether or not it could be finished: on a full disk
+        every retry would otherwise leave one. One that holds messages but no footer is
+        renamed ``*.abandoned.mcap`` and moved from ``paths`` to ``abandoned``: never
+        listed as a good output, and finished by the next recorder started on the
+        directory (or ``afm mcap recover``)."""
+        f = self.file
+        if f is None:
             return 0
-        lost = self.file.pending_messages
-        self._done_messages += self.file.flushed_messages
-        self._done_bytes += self.file.flushed_bytes
-        self.file.abandon()
         self.file = None
+        lost = f.pending_messages
+        finished = f.salvage()
+        self._done_messages += f.flushed_messages
+        if f.flushed_messages == 0:
+            self.paths.remove(f.path)
+            with contextlib.suppress(OSError):
+                f.path.unlink()
+            return lost
+        self._done_bytes += f.flushed_bytes
+        if not finished:
+            self.paths.remove(f.path)
+            dest = f.path.with_name(f.path.name.removesuffix(".mcap") + ABANDONED_SUFFIX)
+            try:
+                os.replace(f.path, dest)
+            except OSError:
+                dest = f.path  # listed as abandoned under its own name
+            self.abandoned.append(dest)
         return lost
 
     def close(self) -> None:
@@ -796,53 +902,184 @@ def recover(
     )
 
 
-def count_seq_step(counts: MutableMapping[str, int], last: int, seq: int) -> None:
-    """One step of a publisher's sequence numbers, counted the one way ``afm inspect``
-    and the recorder count it: a hole (``seq_gaps``, ``seq_missing``), a restart at 0
-    (``seq_restarts``) or a step back (``seq_out_of_order``)."""
-    step = seq - last
-    if step > 1:
-        counts["seq_gaps"] += 1
-        counts["seq_missing"] += step - 1
-    elif step <= 0:
-        counts["seq_restarts" if seq == 0 else "seq_out_of_order"] += 1
+SEQ_JUMP_MAX = 1 << 32  # 50 days of a 1 kHz key: a hole wider is not loss one could believe
+
+
+class SeqTrack:
+    """One publisher's sequence numbers on one key within one run, counted the one way
+    ``afm inspect`` and the recorder count them (into the ``counts`` given to each call).
+
+    The number after the mark (the last one accepted) carries the stream on at once. Any
+    other number (a hole, a step back, a restart, a jump) is believed only once the
+    numbers after it bear it out: it opens a candidate, which is taken when
+    ``RESYNC_AFTER`` numbers in a row go on from it (each 1 to ``SEQ_JUMP_MAX`` past the
+    one before) while the mark's stream does not. So one forged or stray message (seq
+    2**62 in the live run) never becomes the mark that every later real message is
+    judged against: when the mark's stream goes on, the candidate's messages are strays,
+    ``seq_implausible`` (ahead of the mark) or ``seq_out_of_order`` (behind it). A
+    candidate taken is counted by where it starts: ahead of the mark, a hole
+    (``seq_gaps``; ``seq_missing`` numbers missing), or ``seq_resyncs`` past
+    ``SEQ_JUMP_MAX`` (no loss believable); at or behind it, a restarted publisher
+    (``seq_restarts``). Its own holes count as holes. Counts of a hole therefore come up
+    to ``RESYNC_AFTER`` messages after it; ``finish`` takes a candidate still open when
+    the data end (nothing contradicted it).
+
+    ``stride``: the recording kept only the multiples of it (the recorder's ``--raw
+    every:N``); the numbers in between, which it never had, are ``seq_thinned``, not
+    missing. ``first``: the first number accepted (None before).
+    """
+
+    def __init__(self, stride: int = 1) -> None:
+        self.stride = max(1, stride)
+        self.first: int | None = None
+        self.last: int | None = None
+        self._cand: list[int] = []
+
+    def step(self, counts: MutableMapping[str, int], seq: int) -> None:
+        last, cand = self.last, self._cand
+        on_cand = bool(cand) and 0 < seq - cand[-1] <= SEQ_JUMP_MAX
+        if last is None and not on_cand and 0 <= seq <= SEQ_JUMP_MAX:
+            self._drop(counts)
+            self.first = self.last = seq
+            return
+        if last is not None and seq > last and self._kept(last, seq) == 0:  # the next one
+            self._drop(counts)
+            self._hole(counts, last, seq)
+            self.last = seq
+            return
+        if on_cand:
+            cand.append(seq)
+        else:
+            self._drop(counts)
+            self._cand = [seq]
+        if len(self._cand) >= RESYNC_AFTER:
+            self._take(counts)
+
+    def finish(self, counts: MutableMapping[str, int]) -> None:
+        """The data end: a candidate still open is taken."""
+        if self._cand:
+            self._take(counts)
+
+    def _kept(self, a: int, b: int) -> int:
+        """Numbers strictly between a and b (a < b) the recording would have kept."""
+        return (b - 1) // self.stride - a // self.stride
+
+    def _hole(self, counts: MutableMapping[str, int], a: int, b: int) -> None:
+        missing = self._kept(a, b)
+        if missing:
+            counts["seq_gaps"] += 1
+            counts["seq_missing"] += missing
+        if b - a - 1 > missing:
+            counts["seq_thinned"] += b - a - 1 - missing
+
+    def _drop(self, counts: MutableMapping[str, int]) -> None:
+        for seq in self._cand:
+            ahead = self.last is None or seq > self.last
+            counts["seq_implausible" if ahead else "seq_out_of_order"] += 1
+        self._cand = []
+
+    def _take(self, counts: MutableMapping[str, int]) -> None:
+        cand, last = self._cand, self.last
+        start = cand[0]
+        if last is None or start - last > SEQ_JUMP_MAX:
+            counts["seq_resyncs"] += 1
+        elif start > last:
+            self._hole(counts, last, start)
+        else:
+            counts["seq_restarts"] += 1
+        for a, b in itertools.pairwise(cand):
+            self._hole(counts, a, b)
+        if self.first is None:
+            self.first = start
+        self.last, self._cand = cand[-1], []
+
+
+SEQ_COUNTS = (
+    "seq_gaps",
+    "seq_missing",
+    "seq_thinned",
+    "seq_restarts",
+    "seq_out_of_order",
+    "seq_implausible",
+    "seq_resyncs",
+)
+
+
+def raw_every(metadata: list[Metadata]) -> int:
+    """N of the recorder's ``--raw every:N`` from a file's ``modewatch`` record (the
+    recorder's settings as JSON); 1 if it kept every raw chunk or says nothing."""
+    for md in metadata:
+        if md.name != "modewatch":
+            continue
+        try:
+            raw = json.loads(md.metadata.get("recorder", "{}")).get("raw", "all")
+            every = int(raw.removeprefix("every:")) if raw.startswith("every:") else 1
+        except (ValueError, TypeError, AttributeError, RecursionError):
+            every = 1
+        return max(every, 1)
+    return 1
 
 
 def summarize(path: str | Path) -> dict:
-    """What ``afm inspect`` prints: topics with counts, rates and sequence gaps, duration,
-    metadata, and whether the file is complete (a crashed file is read up to its tear)."""
+    """What ``afm inspect`` prints: topics with counts, rates and sequence counts,
+    duration, runs, metadata, and whether the file is complete (a crashed file is read up
+    to its tear).
+
+    Sequence numbers are the messages' own (from their headers: MCAP keeps only the
+    lower 32 bits), counted per channel and run with ``SeqTrack``: a new run on a topic
+    is a ``run_changes``, not a restart or a hole, and on raw topics of a file the
+    recorder thinned (``--raw every:N``, from its ``modewatch`` record) the chunks it
+    skipped on purpose are ``seq_thinned``, apart from real loss (``seq_missing``).
+    ``sequence`` sums these over the topics; ``runs`` lists the runs the messages
+    belong to, with whether their RunStart and RunStop are in the file."""
     s = Scan()
     per: dict[int, dict] = {}
+    tracks: dict[int, SeqTrack] = {}
+    runs: dict[str, dict] = {}
     t_first, t_last = None, 0
     for msg in scan(path, s):
+        info = peek(msg.data)
+        seq, run = (info.seq, info.run_id) if info else (msg.sequence, "")
         c = per.get(msg.channel_id)
         if c is None:
+            topic = s.channels[msg.channel_id].topic
+            stride = raw_every(s.metadata) if kind_of(topic) == "raw" else 1
             c = per[msg.channel_id] = {
                 "messages": 0,
                 "bytes": 0,
                 "first_ns": msg.log_time,
                 "last_ns": msg.log_time,
-                "seq_first": msg.sequence,
-                "seq_last": msg.sequence,
-                "seq_gaps": 0,
-                "seq_missing": 0,
-                "seq_restarts": 0,
-                "seq_out_of_order": 0,
+                "seq_first": seq,
+                "seq_last": seq,
+                "seq_stride": stride,
+                **dict.fromkeys(SEQ_COUNTS, 0),
+                "run_changes": 0,
+                "run_id": run,
             }
-        else:
-            count_seq_step(c, c["seq_last"], msg.sequence)
-            c["seq_last"] = msg.sequence
+            tracks[msg.channel_id] = SeqTrack(stride)
+        elif run != c["run_id"]:
+            tracks[msg.channel_id].finish(c)
+            tracks[msg.channel_id] = SeqTrack(c["seq_stride"])
+            c["run_changes"] += 1
+            c["run_id"] = run
+        tracks[msg.channel_id].step(c, seq)
+        c["seq_last"] = seq
         c["messages"] += 1
         c["bytes"] += len(msg.data)
         c["first_ns"] = min(c["first_ns"], msg.log_time)
         c["last_ns"] = max(c["last_ns"], msg.log_time)
         t_first = msg.log_time if t_first is None else min(t_first, msg.log_time)
         t_last = max(t_last, msg.log_time)
+        if run:
+            _note_run(runs, run, info, msg.data)
+    for cid, track in tracks.items():
+        track.finish(per[cid])
     duration = (t_last - t_first) / 1e9 if t_first is not None else 0.0
     topics = []
     for cid, c in sorted(per.items(), key=lambda kv: s.channels[kv[0]].topic):
         ch = s.channels[cid]
         span = (c.pop("last_ns") - c.pop("first_ns")) / 1e9
+        c.pop("run_id")
         rate = (c["messages"] - 1) / span if span > 0 else 0.0
         schema = s.schemas[ch.schema_id].name if ch.schema_id in s.schemas else ""
         topics.append(
@@ -868,9 +1105,48 @@ def summarize(path: str | Path) -> dict:
         "messages": sum(t["messages"] for t in topics),
         "chunks": s.chunks,
         "chunk_compression": dict(s.chunk_compression),
+        "raw_every": raw_every(s.metadata),
+        "sequence": {k: sum(t[k] for t in topics) for k in (*SEQ_COUNTS, "run_changes")},
+        "runs": list(runs.values()),
         "topics": topics,
         "metadata": {md.name: md.metadata for md in s.metadata},
     }
+
+
+def _note_run(runs: dict[str, dict], run: str, info: Peek | None, data: bytes) -> None:
+    r = runs.get(run)
+    if r is None:
+        r = runs[run] = {"run_id": run, "messages": 0, "run_start": False, "run_stop": ""}
+    r["messages"] += 1
+    if info is not None and info.schema == "afm.RunStart":
+        r["run_start"] = True
+    elif info is not None and info.schema == "afm.RunStop":
+        try:
+            r["run_stop"] = str(json.loads(data)["status"])
+        except (ValueError, KeyError, TypeError, RecursionError):
+            r["run_stop"] = "?"
+
+
+def last_seqs(path: str | Path) -> dict[str, tuple[str, int]]:
+    """Topic -> (run id, seq) of the last message of ours on it in a finished file: where
+    each key's record in it stops. Reads the summary and, per topic, the chunks from the
+    end until one holds a message of that topic (one or two chunks, not the file)."""
+    out: dict[str, tuple[str, int]] = {}
+    with open(path, "rb") as f:
+        reader, summary = _summary(f, path)
+        try:
+            for topic in sorted({c.topic for c in summary.channels.values()}):
+                msgs = reader.iter_messages(topics=[topic], reverse=True)
+                for _, _, msg in itertools.islice(msgs, 64):  # past a few payloads not ours
+                    info = peek(msg.data)
+                    if info is not None:
+                        out[topic] = (info.run_id, info.seq)
+                        break
+        except McapError:
+            raise
+        except Exception as exc:  # a corrupt chunk: struct, zstd, lz4, KeyError, ...
+            raise McapError(f"{path}: corrupt ({type(exc).__name__}: {exc})") from exc
+    return out
 
 
 def is_finished(path: str | Path) -> bool:

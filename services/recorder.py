@@ -8,12 +8,30 @@ bounded buffer; the main thread writes. The publisher never waits on the recorde
 when the buffer is full a message is dropped and counted, never lost silently. The
 status beat carries every count, and at any moment
 
-    received = written + pending + dropped_buffer_full + dropped_write_error + raw_skipped
+    received = written + pending + dropped_buffer_full + dropped_write_error
+               + raw_skipped + corrupt + run_start_duplicates
 
-(written: in a closed chunk in a file; pending: in the buffer or an open chunk).
-SIGINT/SIGTERM: stop listening, write what is buffered, finish the file, exit 0. One
-recorder a directory (``.recorder.lock``); a recorder started on a directory first
-finishes the files a killed one left there (``finish_torn``), so every file is valid.
+(written: in a closed chunk in a file; pending: in the buffer or an open chunk; corrupt
+and run_start_duplicates are not messages to record). SIGINT/SIGTERM: stop listening,
+write what is buffered, finish the file, exit 0.
+
+A write error (a full disk) does not stop the recorder, nor make it try a file a
+message: the file is given up (``Recording.fail``: finished with what reached it if
+the disk takes a footer, removed if it holds nothing, else renamed
+``*.abandoned.mcap``), and for ``--retry-s`` (5 s) every message is counted as
+``dropped_write_error`` without touching the disk; then the next message tries one new
+file. So a full disk costs one file attempt and one ERROR line an interval, the state
+reads ``write failing: <error>`` until a file opens again, and the summary printed at
+exit lists good ``paths`` apart from ``abandoned`` ones, with ``write_errors`` and
+``last_write_error``.
+
+One recorder a directory (``.recorder.lock``). A recorder started on a directory
+subscribes first, then finishes the files a killed one left there on a thread of its own
+(``Repair``: a 1.8 GB file takes about 28 s, and nothing may go unrecorded meanwhile),
+so every file ends valid; it touches only files that were there before it claimed the
+directory. From the newest of those files it also learns where each key's record stops,
+so that ``messages_before_join`` counts what no file holds (a restart's outage, or a
+late join's run so far), not the whole run (``Recorder._track`` says exactly what).
 """
 
 from __future__ import annotations
@@ -27,6 +45,7 @@ import sys
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -66,6 +85,9 @@ class RecorderSettings(BaseModel):
     rotate_mb: Annotated[float, Field(description="Next file at MiB (0: never)", ge=0)] = 4096
     rotate_s: Annotated[float, Field(description="Next file after s (0: never)", ge=0)] = 0
     buffer_mb: Annotated[float, Field(description="Receive buffer, MiB", gt=0)] = 512.0
+    retry_s: Annotated[
+        float, Field(description="After a write error, s before the next file is tried", gt=0)
+    ] = 5.0
 
     @field_validator("raw")
     @classmethod
@@ -131,9 +153,20 @@ class Intake:
 
 
 class Recorder:
-    """The writer side: raw policy, MCAP files, the counts of everything."""
+    """The writer side: raw policy, MCAP files, the counts of everything.
 
-    def __init__(self, settings: RecorderSettings, instrument: str, metadata: dict[str, str]):
+    ``clock``: monotonic seconds, for the back-off after a write error (tests pass
+    their own). ``learn_from(repair)``: judge ``messages_before_join`` against where
+    the directory's files stop (see ``_track``) once ``repair`` has read them.
+    """
+
+    def __init__(
+        self,
+        settings: RecorderSettings,
+        instrument: str,
+        metadata: dict[str, str],
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.settings, self.instrument = settings, instrument
         self.intake = Intake(int(settings.buffer_mb * (1 << 20)))
         self.counters: Counter[str] = Counter()
@@ -142,16 +175,28 @@ class Recorder:
         self.recording = mcap_io.Recording(
             settings.out,
             instrument,
-            metadata,
+            # the settings in every file: afm inspect reads the raw thinning from them
+            {**metadata, "recorder": settings.model_dump_json()},
             settings.policies(),
             mcap_io.RotationPolicy(int(settings.rotate_mb * (1 << 20)), settings.rotate_s),
             library=f"modewatch/{metadata.get('software_version', '')}",
         )
         self.state = "recording"
-        self._lost_in_files = 0
+        self.last_write_error = ""
+        self._clock = clock
+        self._retry_at: float | None = None  # while failing: when the next file may be tried
+        self._failing_since = 0.0
+        self._dropped_at_failure = 0  # dropped_write_error when the failing began
         self._raw_topic_suffix = "/" + keys.RAW
-        self._last_seq: dict[str, tuple[str, int]] = {}  # key -> (run id, seq)
+        self._seq: dict[str, tuple[str, mcap_io.SeqTrack]] = {}  # key -> (run id, its track)
+        self._joined: set[str] = set()
+        self._joins: list[tuple[str, str, int]] = []  # (key, run id, first seq) not yet judged
+        self._repair: Repair | None = None
         self._started: set[str] = set()  # runs whose RunStart is recorded
+
+    def learn_from(self, repair: Repair) -> None:
+        """Judge each key's join against ``repair.history`` once ``repair.done``."""
+        self._repair = repair
 
     def handle(self, key: str, payload: bytes, t_ns: int) -> None:
         if payload[:4] == m.MAGIC and not m.intact(payload):
@@ -167,6 +212,8 @@ class Recorder:
             self._started.add(info.run_id)
         if info is not None:
             self._track(key, info)
+        if self._joins:
+            self._settle_joins()
         if key.endswith(self._raw_topic_suffix) and (
             self.raw_every == 0 or (info is not None and info.seq % self.raw_every)
         ):
@@ -174,28 +221,54 @@ class Recorder:
             return
         if info is None:
             self.counters["unparsed"] += 1
-        elif info.schema == "afm.RunStart":
+        if self._backing_off():
+            self.counters["dropped_write_error"] += 1
+            return
+        if info is not None and info.schema == "afm.RunStart":
             self._note_run(payload)
-        f = self.recording.file
-        before = f.messages if f is not None else 0
-        try:
-            self.recording.write(key, payload, t_ns, info)
-        except OSError as exc:
-            f = self.recording.file
-            taken = f is not None and f.messages > before  # then it is among the pending
-            self._write_failed(exc, 0 if taken else 1)
+            if self._backing_off():  # its metadata record could not be written: nor can it
+                self.counters["dropped_write_error"] += 1
+                return
+        self._write(key, payload, t_ns, info)
 
     def _track(self, key: str, info: mcap_io.Peek) -> None:
-        """What never reached the recorder, from each key's sequence numbers, counted as
-        ``afm inspect`` counts a file (``mcap_io.count_seq_step``: holes within a run,
-        restarts, steps back), and ``messages_before_join`` (a key first seen mid-run:
-        the recorder started, or restarted, late)."""
-        prev = self._last_seq.get(key)
-        self._last_seq[key] = (info.run_id, info.seq)
-        if prev is None and info.seq > 0:
-            self.counters["messages_before_join"] += info.seq
-        elif prev is not None and prev[0] == info.run_id:
-            mcap_io.count_seq_step(self.counters, prev[1], info.seq)
+        """What never reached the recorder, from each key's sequence numbers, counted
+        per run as ``afm inspect`` counts a file (``mcap_io.SeqTrack``: holes, restarts,
+        steps back; a stray number such as a forged 2**62 is ``seq_implausible`` and
+        never the mark later messages are judged by), and where the key was joined.
+
+        ``messages_before_join``: the messages of the run a key was first seen in that
+        were published before this recorder listened and are in none of this
+        directory's files: what a consumer of the directory lacks because the recorder
+        was not running. A key first seen at seq s: if the directory's newest files
+        (``Repair.history``) hold that key of that run up to seq p (this recorder
+        restarted mid-run), s - p - 1, the outage (0 if s <= p); otherwise s, the run
+        so far (a recorder that joined late). Counted once the files are read, not
+        before (``keys_resumed``: the keys counted from a previous record). Holes after
+        the join are ``seq_missing``, not this."""
+        entry = self._seq.get(key)
+        if entry is None or entry[0] != info.run_id:
+            if entry is not None:
+                entry[1].finish(self.counters)
+            entry = self._seq[key] = (info.run_id, mcap_io.SeqTrack())
+        track = entry[1]
+        track.step(self.counters, info.seq)
+        if track.first is not None and key not in self._joined:
+            self._joined.add(key)
+            self._joins.append((key, info.run_id, track.first))
+
+    def _settle_joins(self) -> None:
+        repair = self._repair
+        if repair is not None and not repair.done.is_set():
+            return  # the directory's files are not read yet: judged later, not guessed
+        history = repair.history if repair is not None else {}
+        for key, run, first in self._joins:
+            got = history.get(key)
+            last = got[1] if got is not None and got[0] == run else -1
+            if last >= 0:
+                self.counters["keys_resumed"] += 1
+            self.counters["messages_before_join"] += max(0, first - last - 1)
+        self._joins.clear()
 
     def _note_run(self, payload: bytes) -> None:
         """A run's start, as a metadata record too (config and software version)."""
@@ -216,29 +289,126 @@ class Recorder:
         except OSError as exc:
             self._write_failed(exc, 0)
 
+    def _write(self, key: str, payload: bytes, t_ns: int, info: mcap_io.Peek | None) -> None:
+        f = self.recording.file
+        before = f.messages if f is not None else 0
+        try:
+            self.recording.write(key, payload, t_ns, info)
+        except OSError as exc:
+            f = self.recording.file
+            taken = f is not None and f.messages > before  # then it is among the pending
+            self._write_failed(exc, 0 if taken else 1)
+            return
+        if self._retry_at is not None:
+            self._resumed()
+
+    def _backing_off(self) -> bool:
+        return self._retry_at is not None and self._clock() < self._retry_at
+
     def _write_failed(self, exc: OSError, this_message: int) -> None:
-        lost = self.recording.abandon() + this_message
-        self._lost_in_files += lost
-        log.error("write failed (%s): %d messages lost; starting a new file", exc, lost)
+        """Give the file up, count what it lost, and touch the disk again only after
+        ``retry_s``: one file attempt and one log line an interval, not one a message."""
+        lost = self.recording.fail() + this_message
+        c = self.counters
+        c["dropped_write_error"] += lost
+        c["write_errors"] += 1
+        now = self._clock()
+        error = exc.strerror or str(exc)
+        self.last_write_error = f"{error} ({type(exc).__name__}, errno {exc.errno})"
+        retry = self.settings.retry_s
+        if self._retry_at is None:
+            self._failing_since = now
+            self._dropped_at_failure = c["dropped_write_error"] - lost
+            log.error(
+                "write failed (%s): %d messages lost; no new file for %g s, what arrives "
+                "meanwhile is counted as dropped_write_error",
+                exc,
+                lost,
+                retry,
+            )
+        else:
+            log.error(
+                "write still failing (%s) after %.0f s: %d messages dropped so far; next "
+                "try in %g s",
+                exc,
+                now - self._failing_since,
+                c["dropped_write_error"] - self._dropped_at_failure,
+                retry,
+            )
+        self._retry_at = now + retry
+        self.state = f"write failing: {error}"
+
+    def _resumed(self) -> None:
+        f = self.recording.file
+        log.warning(
+            "writing again (%s) after %.0f s of write errors: %d messages dropped",
+            f.path.name if f is not None else "",
+            self._clock() - self._failing_since,
+            self.counters["dropped_write_error"] - self._dropped_at_failure,
+        )
+        self._retry_at = None
+        if self.state.startswith("write failing"):
+            self.state = "recording"
 
     def idle(self) -> None:
+        if self._joins:
+            self._settle_joins()
         try:
             self.recording.idle()
         except OSError as exc:
             self._write_failed(exc, 0)
 
     def counts(self) -> dict[str, int]:
-        c = Counter(dict.fromkeys(("dropped_buffer_full", "raw_skipped", "unparsed", "corrupt"), 0))
-        c.update(self.intake.counters)
-        c.update(self.counters)
+        c = Counter(
+            dict.fromkeys(
+                (
+                    "dropped_buffer_full",
+                    "dropped_write_error",
+                    "write_errors",
+                    "raw_skipped",
+                    "unparsed",
+                    "corrupt",
+                    "messages_before_join",
+                ),
+                0,
+            )
+        )
+        # copies first (one C-level step under the GIL): the status thread reads while
+        # Zenoh's and the writer's threads add keys, and iterating a dict that grows raises
+        c.update(dict(self.intake.counters))
+        c.update(dict(self.counters))
+        if self._repair is not None:
+            c.update(self._repair.counters())
         queued, queued_bytes = self.intake.queued
         c["written"] = self.recording.flushed_messages
         c["written_bytes"] = self.recording.flushed_bytes
         c["pending"] = queued + self.recording.pending_messages
         c["buffer_bytes"] = queued_bytes
-        c["dropped_write_error"] = self._lost_in_files
         c["files"] = len(self.recording.paths)
+        c["files_abandoned"] = len(self.recording.abandoned)
         return dict(c)
+
+    def gauges(self) -> dict[str, float]:
+        """For a status line beside the counts (whose rates give MB/s written and
+        drops a second): how full the buffer is, how long writes have failed, and the
+        old files still to finish."""
+        _, queued_bytes = self.intake.queued
+        failing = self._retry_at is not None
+        return {
+            "buffer_fill": queued_bytes / self.intake.capacity,
+            "write_failing_s": self._clock() - self._failing_since if failing else 0.0,
+            "repair_pending_files": float(self._repair.pending) if self._repair else 0.0,
+        }
+
+    def summary(self) -> dict:
+        """The counts, with the files: ``paths`` finished and good, ``abandoned`` given up
+        after a write error without a footer (recover them), and the last write error."""
+        return {
+            **self.counts(),
+            "last_write_error": self.last_write_error,
+            "paths": [str(p) for p in self.recording.paths],
+            "abandoned": [str(p) for p in self.recording.abandoned],
+        }
 
     def run(self, stopper: Stopper) -> None:
         while not stopper.stopped:
@@ -249,16 +419,32 @@ class Recorder:
                 self.handle(*item)
 
     def drain_and_close(self) -> None:
+        """Write what is buffered and finish the file. While writes fail, the buffer
+        gets one more file attempt now rather than being dropped for the rest of the
+        back-off."""
         self.state = "stopping"
+        if self._retry_at is not None:
+            self._retry_at = self._clock()
         while (item := self.intake.get(timeout=0)) is not None:
             self.handle(*item)
         try:
             self.recording.close()
         except OSError as exc:
             self._write_failed(exc, 0)
+        for _, track in self._seq.values():
+            track.finish(self.counters)
+        if self._joins and self._repair is not None and not self._repair.done.is_set():
+            # stopped before the old files were read: these keys' joins are not judged
+            self.counters["joins_unjudged"] += len(self._joins)
+            self._joins.clear()
+        self._settle_joins()
 
 
 LOCK_NAME = ".recorder.lock"
+RECOVERING_SUFFIX = ".recovering"
+#: files whose last records say where a restarted recorder's keys stop: a killed
+#: recorder's last file, or the one before if it had just rotated
+HISTORY_FILES = 2
 
 
 class DirectoryInUseError(RuntimeError):
@@ -284,38 +470,114 @@ def claim_directory(out: Path) -> int:
     return fd
 
 
-def finish_torn(out: Path, counters: Counter[str]) -> list[Path]:
-    """Finish every file a killed recorder left in ``out`` (no footer, a torn last chunk):
-    each is rewritten in place with every complete record it holds (``mcap_io.recover``,
-    then an atomic rename). What the torn tail held is lost; it is counted here
-    (``bytes_torn``) and shows as a sequence gap in ``afm inspect``. Call it only while
-    holding the directory (``claim_directory``)."""
-    done = []
+def survey(out: Path, prefix: str) -> tuple[list[Path], list[Path]]:
+    """What a recorder that has just claimed ``out`` finds there, before it writes a file
+    of its own (so neither list ever holds one): every unfinished ``*.mcap`` (a killed
+    recorder's), and the newest ``HISTORY_FILES`` of this instrument's recordings,
+    newest first (where its keys stop). A repair's temporary file left by a recorder
+    killed while repairing is removed (the file it was repairing is still there,
+    untouched)."""
+    for tmp in out.glob("*.mcap" + RECOVERING_SUFFIX):
+        tmp.unlink(missing_ok=True)
+    name = re.compile(
+        re.escape(prefix) + r"-(\d{8}T\d{6}Z)-(\d+)(?:\.(\d+))?(?:\.abandoned)?\.mcap"
+    )
+    torn, named = [], []
     for path in sorted(out.glob("*.mcap")):
-        if mcap_io.is_finished(path):
-            continue
-        tmp = path.with_name(path.name + ".recovering")
         try:
-            report = mcap_io.recover(path, tmp)
-            os.replace(tmp, path)
-        except (OSError, mcap_io.McapError) as exc:
-            counters["files_unrecoverable"] += 1
-            log.error("cannot finish %s, left as it is: %s", path, exc)
-            tmp.unlink(missing_ok=True)
-            continue
-        torn = report.source_bytes - report.salvaged_bytes
-        counters["files_recovered"] += 1
-        counters["messages_recovered"] += report.messages
-        counters["bytes_torn"] += torn
-        log.warning(
-            "finished %s, left unfinished by a recorder that died: %d messages kept, "
-            "%d torn bytes lost",
-            path.name,
-            report.messages,
-            torn,
-        )
-        done.append(path)
-    return done
+            if not mcap_io.is_finished(path):
+                torn.append(path)
+        except OSError as exc:
+            log.warning("cannot read %s: %s", path, exc)
+        if match := name.fullmatch(path.name):
+            stamp, index, again = match.groups()  # Recording's names: in time order
+            named.append(((stamp, int(index), int(again or 0)), path))
+    recent = [path for _, path in sorted(named, reverse=True)[:HISTORY_FILES]]
+    return torn, recent
+
+
+def finish_torn(path: Path) -> Counter[str]:
+    """Finish a file a killed recorder left (no footer, a torn last chunk): it is
+    rewritten in place with every complete record it holds (``mcap_io.recover``, then an
+    atomic rename). What the torn tail held is lost; it is counted (``bytes_torn``) and
+    shows as a sequence gap in ``afm inspect``. Call it only while holding the directory
+    (``claim_directory``), on a file from before (``survey``)."""
+    counters: Counter[str] = Counter()
+    tmp = path.with_name(path.name + RECOVERING_SUFFIX)
+    try:
+        report = mcap_io.recover(path, tmp)
+        os.replace(tmp, path)
+    except (OSError, mcap_io.McapError) as exc:
+        counters["files_unrecoverable"] += 1
+        log.error("cannot finish %s, left as it is: %s", path, exc)
+        tmp.unlink(missing_ok=True)
+        return counters
+    torn = report.source_bytes - report.salvaged_bytes
+    counters["files_recovered"] += 1
+    counters["messages_recovered"] += report.messages
+    counters["bytes_torn"] += torn
+    log.warning(
+        "finished %s, left unfinished by a recorder that died: %d messages kept, "
+        "%d torn bytes lost",
+        path.name,
+        report.messages,
+        torn,
+    )
+    return counters
+
+
+class Repair:
+    """A killed recorder's files, finished on a thread of its own while this recorder
+    records (``finish_torn`` on each of ``torn``), then ``history``: topic -> (run id,
+    last seq) over ``recent``, newest file first, where each key's record in this
+    directory stops (``mcap_io.last_seqs``), for the recorder's ``messages_before_join``.
+    ``done`` is set when both are, or when either failed (then ``history`` is what was
+    read: a key missing from it counts as never recorded)."""
+
+    def __init__(self, torn: list[Path], recent: list[Path]) -> None:
+        self.torn, self.recent = torn, recent
+        self.history: dict[str, tuple[str, int]] = {}
+        self.done = threading.Event()
+        self._counters: Counter[str] = Counter()
+        self._pending = len(torn)
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self.run, name="recorder-repair", daemon=True)
+
+    def start(self) -> Repair:
+        if self.torn:
+            log.warning("finishing %d files a killed recorder left, while recording", self._pending)
+        self._thread.start()
+        return self
+
+    def run(self) -> None:
+        try:
+            for path in self.torn:
+                got = finish_torn(path)
+                with self._lock:
+                    self._counters.update(got)
+                    self._pending -= 1
+            history: dict[str, tuple[str, int]] = {}
+            for path in self.recent:
+                try:
+                    for topic, last in mcap_io.last_seqs(path).items():
+                        history.setdefault(topic, last)
+                except (OSError, mcap_io.McapError) as exc:
+                    log.warning("cannot read where %s stops: %s", path.name, exc)
+            self.history = history
+        except Exception:  # never the recorder's end: its joins count as never recorded
+            log.exception("repairing the directory failed")
+        finally:
+            self.done.set()
+
+    @property
+    def pending(self) -> int:
+        """Files still to finish."""
+        with self._lock:
+            return self._pending
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counters)
 
 
 def join_run(session: Session, instrument: str, rec: Recorder, timeout: float = 2.0) -> None:
@@ -344,26 +606,30 @@ def main(settings: RecorderSettings, instrument: str, transport: TransportConfig
     metadata = {
         "software_version": software_version(),
         "instrument": instrument,
-        "recorder": settings.model_dump_json(),
         "transport": transport.model_dump_json(),
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
+    # what is in the directory before this recorder writes a file: the only files repaired
+    torn, recent = survey(Path(settings.out), instrument)
     rec = Recorder(settings, instrument, metadata)
-    finish_torn(Path(settings.out), rec.counters)
+    repair = Repair(torn, recent)
+    rec.learn_from(repair)
     with (
         Session(transport) as session,
-        StatusBeat(session, instrument, SERVICE, rec.counts, lambda: rec.state),
+        StatusBeat(session, instrument, SERVICE, rec.counts, lambda: rec.state, gauges=rec.gauges),
     ):
         for name in settings.names:
             session.subscribe(keys.key(instrument, name), rec.intake.put)
+        repair.start()  # after subscribing: nothing goes unrecorded while it runs
         join_run(session, instrument, rec)
         rec.run(stopper)
     rec.drain_and_close()  # the session is closed: nothing more arrives
-    counts = rec.counts()
-    log.info("recorded: %s", json.dumps(counts, sort_keys=True))
+    summary = rec.summary()
+    log.info("recorded: %s", json.dumps(summary, sort_keys=True))
+    if repair.pending:
+        log.warning("stopped while finishing old files: the next recorder finishes them")
     cpu = os.times()
-    done = {**counts, "cpu_s": round(cpu.user + cpu.system, 3)}
-    print(json.dumps({**done, "paths": [str(p) for p in rec.recording.paths]}), flush=True)
+    print(json.dumps({**summary, "cpu_s": round(cpu.user + cpu.system, 3)}), flush=True)
     os.close(lock)
     return 0
 
@@ -408,6 +674,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--buffer-mb", type=float, default=d.buffer_mb, help="receive buffer (default: %(default)s)"
     )
+    p.add_argument(
+        "--retry-s",
+        type=float,
+        default=d.retry_s,
+        help="after a write error (a full disk), seconds before one new file is tried; "
+        "messages meanwhile are counted as dropped_write_error (default: %(default)s)",
+    )
     add_transport_args(p)
     return p
 
@@ -424,6 +697,7 @@ def settings_from_args(args: argparse.Namespace) -> RecorderSettings:
         rotate_mb=args.rotate_mb,
         rotate_s=args.rotate_s,
         buffer_mb=args.buffer_mb,
+        retry_s=args.retry_s,
     )
 
 

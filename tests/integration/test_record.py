@@ -327,3 +327,74 @@ def test_bench_record_prints_the_recorder_beside_the_disk(tmp_path) -> None:
         assert run["lost"] == 0 and run["mb_per_s"] > 0
     assert d["lossless"] and d["writer_alone"]["mb_per_s"] > 0
     assert not any(tmp_path.rglob("*.mcap"))  # cleaned up after itself
+
+
+def _first_and_last(path) -> tuple[dict[str, tuple[str, int]], dict[str, tuple[str, int]]]:
+    """Per topic, (run id, seq) of the first and of the last message of ours in a file."""
+    first: dict[str, tuple[str, int]] = {}
+    last: dict[str, tuple[str, int]] = {}
+    for r in mcap_io.read_messages(path):
+        info = mcap_io.peek(r.data)
+        if info is not None:
+            first.setdefault(r.topic, (info.run_id, info.seq))
+            last[r.topic] = (info.run_id, info.seq)
+    return first, last
+
+
+def test_a_recorder_restarted_mid_run_counts_the_outage_not_the_run(tmp_path) -> None:
+    """A recorder killed mid-run and another started on its directory: the new one
+    finishes the torn file (beside recording), and its messages_before_join is what
+    neither file holds, key by key: the outage, not the run so far as before."""
+    ep = free_endpoint()
+    # real time at 20 MS/s (the least this cantilever allows), sweeping until stopped: the
+    # run outlasts a recorder's restart however loaded the machine
+    sweep = ["--start-hz", "165500", "--stop-hz", "166500", "--step-hz", "500"]
+    sweep += ["--dwell", "0.2", "--sample-rate", "20e6", "--repeats", "0"]
+    sim = start(stream_commands(ep, sweep, 65536, pace="realtime")["fpga_sim"])
+    out = tmp_path / "rec"
+    recorder = [*RECORDER, "-e", ep, "--out", str(out), "--chunk-mb", "0.25"]
+    first = start(recorder)
+    tap = Tap(ep)
+    second = None
+    try:
+        assert tap.wait_for(lambda t: t.status("fpga_sim") and t.status("recorder"), 60)
+        tap.control("start")
+        assert tap.wait_for(lambda t: _counter("recorder", "written")(t) > 40, 30)
+        first.send_signal(signal.SIGKILL)
+        first.wait(timeout=10)
+        (torn,) = out.glob("*.mcap")
+        assert not mcap_io.is_finished(torn)
+        second = start(recorder)
+        assert tap.wait_for(lambda t: _counter("recorder", "files_recovered")(t) == 1, 60)
+        assert tap.wait_for(lambda t: _counter("recorder", "written")(t) > 20, 30)
+        tap.control("stop")
+        stop_key = keys.key("sim0", keys.RUN_STOP)
+        assert tap.wait_for(lambda t: t.by_key.get(stop_key), 60)
+        ended = time.time_ns()
+        assert tap.wait_for(lambda t: t.status("recorder")["t_ns"] > ended, 30)  # taken in
+        assert stop(second) == 0, log_of(second)[-3000:]
+        final = json.loads(second.communicate()[0].strip().splitlines()[-1])
+        assert stop(sim) == 0
+    finally:
+        tap.close()
+        for p in (sim, first, second):
+            if p is not None and p.poll() is None:
+                p.kill()
+    (mine,) = map(type(tmp_path), final["paths"])
+    assert final["files_recovered"] == 1 and mcap_io.summarize(torn)["complete"]
+    assert final["dropped_buffer_full"] == 0 and final["abandoned"] == []
+    _, before = _first_and_last(torn)
+    after, _ = _first_and_last(mine)
+    raw = keys.key("sim0", keys.RAW)
+    outage = {
+        topic: max(0, seq - before[topic][1] - 1)
+        if topic in before and before[topic][0] == run
+        else seq
+        for topic, (run, seq) in after.items()
+    }
+    assert 0 < outage[raw] < after[raw][1]  # raw chunks the first file holds are not missed
+    assert final["messages_before_join"] == sum(outage.values())
+    # the keys counted from the first file (JSON in its last chunk died with the recorder:
+    # those keys are counted whole, as no file holds them)
+    resumed = [t for t, (run, _) in after.items() if t in before and before[t][0] == run]
+    assert raw in resumed and final["keys_resumed"] == len(resumed)

@@ -568,7 +568,7 @@ def test_featurizer_counts_each_bad_payload_once_and_good_chunks_pass(events) ->
     """Bad payloads between the chunks of a clean stream are each counted once under
     their reason and change nothing: the good chunks give exactly the outputs they give
     alone."""
-    node, clean = FeaturizerNode(FEAT), FeaturizerNode(FEAT)
+    node, clean = FeaturizerNode(FEAT, producer="p"), FeaturizerNode(FEAT, producer="p")
     seen: list[str] = []
     node.on_reject = lambda reason, detail: seen.append(reason)
     out, alone = [], []

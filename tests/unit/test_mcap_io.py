@@ -21,13 +21,13 @@ RAW = "afm/sim0/raw"
 STATUS = "afm/sim0/status/x"
 
 
-def raw_payload(seq: int, n: int = 4096) -> bytes:
+def raw_payload(seq: int, n: int = 4096, run_id: str = "r1") -> bytes:
     msg = m.RawChunk.make(
         instrument="sim0",
-        run_id="r1",
+        run_id=run_id,
         seq=seq,
-        t_ns=1_000_000 + seq,
-        first_sample=seq * n,
+        t_ns=1_000_000 + seq % (1 << 40),
+        first_sample=seq * n if seq < 1 << 40 else 0,  # a forged seq: within the model's range
         n_samples=n,
         sample_rate_hz=250e6,
         adc_bits=14,
@@ -54,6 +54,33 @@ def status_payload(seq: int) -> bytes:
         counters={"n": seq},
     )
     return bytes(m.encode(st))
+
+
+def run_start_payload(run_id: str) -> bytes:
+    start = m.RunStart.make(
+        instrument="sim0",
+        run_id=run_id,
+        seq=0,
+        t_ns=500_000,
+        software_version="1",
+        sample_rate_hz=250e6,
+        chunk_samples=4096,
+        config={"sweep": {"step_hz": 500}},
+    )
+    return bytes(m.encode(start))
+
+
+def run_stop_payload(run_id: str, chunks: int) -> bytes:
+    stop = m.RunStop.make(
+        instrument="sim0",
+        run_id=run_id,
+        seq=0,
+        t_ns=3_000_000,
+        status="completed",
+        chunks=chunks,
+        samples=chunks * 4096,
+    )
+    return bytes(m.encode(stop))
 
 
 def synthetic(n: int = 60) -> list[tuple[str, bytes, int]]:
@@ -130,21 +157,21 @@ def test_inspect_counts_rates_and_sequence_gaps(tmp_path) -> None:
     path = tmp_path / "a.mcap"
     f = io.McapFile(path, POLICIES)
     f.add_metadata("modewatch", {"software_version": "1"})
-    for seq in [0, 1, 2, 5, 6, 0, 1]:  # 3 and 4 missing, then a new run
-        f.write(RAW, raw_payload(seq), 1_000_000_000 + 100_000_000 * len(f.channels) + seq)
+    # 3 and 4 missing, then the publisher restarts within the run (each borne out by the
+    # RESYNC_AFTER numbers that follow it)
+    seqs = [0, 1, 2, *range(5, 5 + io.RESYNC_AFTER), *range(io.RESYNC_AFTER)]
+    for i, seq in enumerate(seqs):
+        f.write(RAW, raw_payload(seq), 1_000_000_000 + 100_000_000 * len(f.channels) + i)
     for i in range(11):
         f.write(STATUS, status_payload(i), 2_000_000_000 + i * 100_000_000)  # 10 Hz for 1 s
     f.close()
     s = io.summarize(path)
-    assert s["complete"] and s["messages"] == 18 and s["metadata"]["modewatch"]
+    assert s["complete"] and s["messages"] == len(seqs) + 11 and s["metadata"]["modewatch"]
     by = {t["topic"]: t for t in s["topics"]}
     raw = by[RAW]
-    assert (raw["messages"], raw["seq_gaps"], raw["seq_missing"], raw["seq_restarts"]) == (
-        7,
-        1,
-        2,
-        1,
-    )
+    counted = ("messages", "seq_gaps", "seq_missing", "seq_restarts", "seq_implausible")
+    assert [raw[k] for k in counted] == [len(seqs), 1, 2, 1, 0]
+    assert raw["seq_thinned"] == raw["run_changes"] == 0 and raw["seq_stride"] == 1
     assert by[STATUS]["rate_hz"] == pytest.approx(10.0)
     assert by[STATUS]["seq_gaps"] == 0
     assert s["duration_s"] == pytest.approx(2.0, abs=0.01)
@@ -239,3 +266,150 @@ def test_peek_reads_both_forms_and_refuses_others() -> None:
     assert io.peek(status_payload(3)).schema == "afm.Status"
     for bad in (b"", b"AFMB\xff\xff\xff\xff", b"{nope", b'{"schema_name": "x"}', b"\x00" * 9):
         assert io.peek(bad) is None
+
+
+def _counted(seqs: list[int], stride: int = 1, finish: bool = True) -> dict[str, int]:
+    from collections import Counter
+
+    counts: Counter[str] = Counter()
+    track = io.SeqTrack(stride)
+    for seq in seqs:
+        track.step(counts, seq)
+    if finish:
+        track.finish(counts)
+    return {k: v for k, v in counts.items() if v}
+
+
+def test_one_forged_number_is_a_stray_never_the_mark() -> None:
+    """A single seq 2**62 in a stream: counted as implausible, and every later real
+    number carries the stream on (it was taken as the mark: ~2**62 missing, then each
+    later message a step back)."""
+    assert _counted([*range(20), 1 << 62, *range(20, 100)]) == {"seq_implausible": 1}
+    # the same behind the mark: a late or repeated message
+    assert _counted([*range(20), 5, *range(20, 40)]) == {"seq_out_of_order": 1}
+    # and as the very first number: never the base of later counts
+    assert _counted([1 << 62, *range(3, 40)]) == {"seq_implausible": 1}
+
+
+def test_a_new_stream_is_taken_after_resync_after_numbers_in_a_row() -> None:
+    from collections import Counter
+
+    n = io.RESYNC_AFTER
+    # a publisher restarted at 0: taken on its n-th number, counted once, nothing stray
+    counts: Counter[str] = Counter()
+    track = io.SeqTrack()
+    for seq in [*range(1000), *range(n - 1)]:
+        track.step(counts, seq)
+    assert counts["seq_restarts"] == 0  # not yet borne out
+    track.step(counts, n - 1)
+    assert counts["seq_restarts"] == 1 and track.last == n - 1
+    for seq in range(n, 50):
+        track.step(counts, seq)
+    assert {k: v for k, v in counts.items() if v} == {"seq_restarts": 1}
+    # a hole, borne out: counted as loss, with the holes inside the new stream
+    assert _counted([*range(10), 13, 14, 16, *range(17, 30)]) == {"seq_gaps": 2, "seq_missing": 4}
+    # a jump too far to be loss, borne out: a resync, no loss counted
+    far = io.SEQ_JUMP_MAX + 100
+    assert _counted([*range(10), *range(far, far + n + 5)]) == {"seq_resyncs": 1}
+    # at the end of the data a candidate is taken as it stands; before it, it is pending
+    assert _counted([*range(10), 0, 1]) == {"seq_restarts": 1}
+    assert _counted([*range(10), 0, 1], finish=False) == {}
+
+
+def test_a_thinned_stream_counts_what_it_skipped_apart_from_loss() -> None:
+    """stride 10 (--raw every:10): 40 lost of 0, 10, ..., 90; the rest absent on purpose."""
+    seqs = [0, 10, 20, 30, 50, 60, 70, 80, 90]
+    assert _counted(seqs, stride=10) == {"seq_gaps": 1, "seq_missing": 1, "seq_thinned": 81}
+    assert _counted(seqs) == {"seq_gaps": 8, "seq_missing": 82}  # read as unthinned
+
+
+def test_inspect_takes_the_headers_seq_not_mcaps_32_bits(tmp_path) -> None:
+    """MCAP keeps seq mod 2**32: a forged 2**62 is 0 there and read a restart (then a
+    hole of 20 when the stream went on); inspect reads the header's own seq."""
+    path = tmp_path / "a.mcap"
+    f = io.McapFile(path, POLICIES)
+    for i, seq in enumerate([*range(20), 1 << 62, *range(20, 40)]):
+        f.write(RAW, raw_payload(seq), 1000 + i)
+    f.close()
+    (raw,) = io.summarize(path)["topics"]
+    assert raw["seq_implausible"] == 1
+    assert raw["seq_restarts"] == raw["seq_gaps"] == raw["seq_out_of_order"] == 0
+
+
+def test_last_seqs_reads_where_each_key_stops_from_the_end(tmp_path) -> None:
+    path = tmp_path / "a.mcap"
+    f = io.McapFile(path, POLICIES)
+    for i in range(200):
+        f.write(RAW, raw_payload(i, 1024, run_id="r1" if i < 150 else "r2"), 1000 + i)
+        if i % 50 == 0:
+            f.write(STATUS, status_payload(i // 50), 1000 + i)
+    f.write(RAW, b"not a message", 2000)  # the newest on its topic: not ours, passed over
+    f.close()
+    assert f.chunk_count > 5
+    assert io.last_seqs(path) == {RAW: ("r2", 199), STATUS: ("", 3)}
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(path.read_bytes()[:-100])
+    with pytest.raises(io.McapError):
+        io.last_seqs(torn)
+
+
+def _disk_full(fd, pieces) -> int:
+    """os.writev on a full disk: part of the first piece reaches the file, then ENOSPC."""
+    import errno
+
+    os.write(fd, bytes(pieces[0])[:10])
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def test_a_write_error_mid_record_leaves_a_file_salvage_can_finish(tmp_path, monkeypatch) -> None:
+    """A chunk torn by ENOSPC: pos stays at the last whole record, and once the disk takes
+    a few KiB again salvage cuts the torn bytes, drops the open chunks and writes the
+    footer: a valid file holding exactly what was flushed, its statistics agreeing."""
+    path = tmp_path / "a.mcap"
+    f = io.McapFile(path, POLICIES)
+    sent = synthetic(40)
+    for topic, payload, t in sent:
+        f.write(topic, payload, t)
+    f.flush()
+    whole, flushed = f.pos, f.flushed_messages
+    monkeypatch.setattr(io.os, "writev", _disk_full)
+    with pytest.raises(OSError, match="No space"):
+        for i in range(40, 80):
+            f.write(RAW, raw_payload(i), 20_000 + i)
+    assert f.pos == whole < os.path.getsize(path)  # the torn bytes are there, not counted
+    assert f.pending_messages > 0
+    monkeypatch.undo()
+    assert f.salvage() and io.is_finished(path)
+    back = [(r.topic, r.data, r.log_time) for r in io.read_messages(path)]
+    assert sorted(back, key=lambda x: x[2]) == sorted(sent, key=lambda x: x[2])
+    with open(path, "rb") as fh:
+        stats = make_reader(fh, validate_crcs=True).get_summary().statistics
+    assert stats.message_count == flushed == len(sent)
+    assert stats.message_end_time == max(t for _, _, t in sent)
+
+
+def test_a_file_the_disk_refuses_a_footer_ends_at_its_last_whole_record(
+    tmp_path, monkeypatch
+) -> None:
+    path = tmp_path / "a.mcap"
+    f = io.McapFile(path, POLICIES)
+    for topic, payload, t in synthetic(40):
+        f.write(topic, payload, t)
+    f.flush()
+    whole, flushed = f.pos, f.flushed_messages
+    f.write(RAW, raw_payload(99), 30_000)  # into an open chunk
+    monkeypatch.setattr(io.os, "writev", _disk_full)
+    with pytest.raises(OSError):
+        f.flush()
+    assert not f.salvage()  # no footer fits
+    monkeypatch.undo()
+    assert os.path.getsize(path) == whole and not io.is_finished(path)
+    assert io.recover(path, tmp_path / "fixed.mcap").messages == flushed
+
+
+def test_a_file_whose_header_cannot_be_written_is_not_left_behind(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(io.os, "writev", _disk_full)
+    with pytest.raises(OSError, match="No space"):
+        io.McapFile(tmp_path / "a.mcap")
+    monkeypatch.undo()
+    assert list(tmp_path.iterdir()) == []
