@@ -261,6 +261,7 @@ class StatusLine:
             f = self.latest.get("fpga_sim")
             z = self.latest.get("featurizer")
             i = self.latest.get("inference")
+            r = self.latest.get("recorder")
         parts = []
         if f:
             msps = f.rates.get("samples_published", 0) / 1e6
@@ -282,6 +283,14 @@ class StatusLine:
                 f"inference {i.rates.get('windows_analysed', 0):6.0f} windows/s "
                 f"dropped {c.get('dropped', 0)} rejected {c.get('rejected', 0)} "
                 f"p99 {g.get('latency_p99_ms', 0):.1f} ms {flags}"
+            )
+        if r:  # a recorder that cannot write must not look healthy
+            c = r.counters
+            dropped = c.get("dropped_buffer_full", 0) + c.get("dropped_write_error", 0)
+            parts.append(
+                f"recorder {r.rates.get('written_bytes', 0) / 1e6:6.1f} MB/s dropped {dropped} "
+                f"write errors {c.get('write_errors', 0)}"
+                + ("" if r.state == "recording" else f" ({r.state})")
             )
         restarts = sum(k.restarts for k in kids)
         parts.append(f"restarts {restarts}")

@@ -251,3 +251,26 @@ def test_status_line_shows_only_its_own_children() -> None:
     line.keep_only({999})  # its child restarted under that pid
     line.on_status("afm/sim0/status/inference", status("inference", 999, 882))
     assert line.latest["inference"].counters["dropped"] == 882
+
+
+def test_status_line_shows_a_recorder_that_cannot_write() -> None:
+    """Row 6 of the report: on a full disk the terminal looked healthy."""
+    from services.up import StatusLine
+
+    msg = m.Status.make(
+        instrument="sim0",
+        run_id="r",
+        seq=0,
+        t_ns=1,
+        service="recorder",
+        state="write failing: [Errno 28] No space left on device",
+        uptime_s=1.0,
+        counters={"dropped_write_error": 120, "dropped_buffer_full": 3, "write_errors": 4},
+        rates={"written_bytes": 0.0},
+        gauges={},
+    )
+    line = StatusLine()
+    line.on_status("afm/sim0/status/recorder", m.encode(msg))
+    text = line.line([])
+    assert "recorder    0.0 MB/s dropped 123 write errors 4" in text, text
+    assert "No space left on device" in text
