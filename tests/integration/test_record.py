@@ -398,3 +398,71 @@ def test_a_recorder_restarted_mid_run_counts_the_outage_not_the_run(tmp_path) ->
     # those keys are counted whole, as no file holds them)
     resumed = [t for t, (run, _) in after.items() if t in before and before[t][0] == run]
     assert raw in resumed and final["keys_resumed"] == len(resumed)
+
+
+def _file_limit(nbytes: int):
+    """A child's preexec: files it writes stop at ``nbytes`` (RLIMIT_FSIZE; SIGXFSZ
+    ignored, so a write past it fails with EFBIG, as a full disk fails with ENOSPC)."""
+    import resource
+
+    def preexec() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
+
+    return preexec
+
+
+def test_a_recorder_that_cannot_write_backs_off_and_every_file_it_lists_is_whole(
+    tmp_path,
+) -> None:
+    """Row 6 of the report, with a real process and real write errors: each file may hold
+    only 3 MiB while 40 MB/s of raw arrive. The recorder goes on, tries one file every
+    --retry-s (not one a message: 12 505 empty files in 30 s before), says it is failing on
+    status, and at stop lists only whole files as outputs, the rest apart."""
+    ep = free_endpoint()
+    sweep = ["--start-hz", "165500", "--stop-hz", "166500", "--step-hz", "500"]
+    sweep += ["--dwell", "0.2", "--sample-rate", "20e6", "--repeats", "0"]
+    sim = start(stream_commands(ep, sweep, 65536, pace="realtime")["fpga_sim"])
+    out = tmp_path / "rec"
+    argv = [*RECORDER, "-e", ep, "--out", str(out), "--chunk-mb", "0.25", "--retry-s", "2"]
+    log = open(tmp_path / "rec.err", "w+")  # noqa: SIM115 (closed below)
+    rec = subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=log, text=True, preexec_fn=_file_limit(3 << 20)
+    )
+    tap = Tap(ep)
+    states: set[str] = set()
+    try:
+        assert tap.wait_for(lambda t: t.status("fpga_sim") and t.status("recorder"), 60)
+        tap.control("start")
+        t0 = time.monotonic()
+
+        def failing(t) -> bool:
+            states.add(t.status("recorder").get("state", ""))
+            return _counter("recorder", "write_errors")(t) >= 3
+
+        assert tap.wait_for(failing, 60), (
+            "fewer than 3 write errors in 60 s",
+            tap.status("recorder"),
+        )
+        elapsed = time.monotonic() - t0
+        assert rec.poll() is None, "the recorder exited on a write error"
+        rec.send_signal(signal.SIGTERM)
+        final = json.loads(rec.communicate(timeout=30)[0].strip().splitlines()[-1])
+        assert stop(sim) == 0
+    finally:
+        tap.close()
+        for p in (sim, rec):
+            if p.poll() is None:
+                p.kill()
+    log.seek(0)
+    errors = [line for line in log.read().splitlines() if " ERROR " in line]
+    attempts = len(final["paths"]) + len(final["abandoned"])
+    assert attempts <= elapsed / 2 + 3, (attempts, elapsed, final)  # one a retry interval
+    assert len(errors) <= final["write_errors"] <= attempts, (errors, final)
+    assert any(s.startswith("write failing") for s in states), states
+    assert "File too large" in final["last_write_error"]
+    assert final["dropped_write_error"] > 0
+    for path in final["paths"]:
+        assert mcap_io.summarize(path)["complete"], path
+    on_disk = sorted(str(p) for p in out.glob("*.mcap"))
+    assert on_disk == sorted(final["paths"] + final["abandoned"])  # no stray empty file
