@@ -27,13 +27,15 @@ more than its own length), or samples
 missing between two windows (the featurizer restarted after lost raw chunks: the start
 samples no longer match the period count at the drive frequency).
 
-A message is never configuration. One whose seq or periods step back within a run, or
-jump further ahead than the drive frequency allows since the last accepted one
-(``implausible``), or that another featurizer made (``producer_change``), is rejected
-and moves no high-water mark: one forged message cannot freeze the stream. A stream of
-them that keeps arriving, each after the one before, is a restarted featurizer (a new
-producer, its seq and periods counting from 0 again): after
-:data:`afm_core.streams.RESYNC_AFTER` messages it is taken up (``resyncs``,
+A message is never configuration. One of another run than the one followed is refused
+(``other_run``) unless its run/start was heard or 8 come in a row
+(:class:`afm_core.streams.RunGate`): a forged run id clears no alert. One whose seq or
+periods step back within a run, or jump further ahead than the drive frequency allows
+since the last accepted one (``implausible``), or that another featurizer made
+(``producer_change``), is rejected and moves no high-water mark: one forged message
+cannot freeze the stream. A stream of them that keeps arriving, each after the one
+before, is a restarted featurizer (a new producer, its seq and periods counting from 0
+again): after :data:`afm_core.streams.RESYNC_AFTER` messages it is taken up (``resyncs``,
 ``upstream_restarts``, with the outage in raw samples), then the same reset as a gap.
 """
 
@@ -52,7 +54,7 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.model.flags import MODES, FlagSet, window_features
 from afm_core.model.predictor import ModelMismatch, Predictor
-from afm_core.streams import Position, Resync, jump_limit, missed_before
+from afm_core.streams import Position, Resync, RunGate, jump_limit, missed_before
 
 Output = tuple[str, m.Message, dict[str, np.ndarray]]
 #: the sources that ``both`` combines
@@ -291,6 +293,8 @@ class InferenceNode:
         #: where a predecessor of this node stopped (the service hands it over at start):
         #: a restart mid-run counts as missed what came after it, not the whole run
         self.resumed: Position | None = None
+        #: the run followed; the service announces each run/start it hears
+        self.runs = RunGate()
         self._seq_out = dict.fromkeys((keys.PRED, keys.MODES, keys.ALERTS), 0)
         self._new_run_state()
 
@@ -369,6 +373,11 @@ class InferenceNode:
         index = a["period_index"]
         if np.any(np.diff(index) <= 0):
             return self._reject("out_of_order", f"periods {index.tolist()} within seq {msg.seq}")
+        if not self.runs.admit(msg.run_id, msg.seq):
+            return self._reject(
+                "other_run",
+                f"windows of run {msg.run_id!r} while {self._run!r} runs, and no run/start of it",
+            )
         out: list[Output] = []
         if msg.run_id != self._run:
             out += self._run_change(msg.run_id, now_ns)

@@ -13,6 +13,7 @@ Both are counted by the caller (``rejected_implausible``, ``resyncs``).
 
 from __future__ import annotations
 
+from collections import deque
 from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -95,3 +96,43 @@ def missed_before(position: Position | None, run_id: str, seq: int) -> tuple[int
     if position is None or position.run_id != run_id or position.seq >= seq:
         return seq, 0
     return seq - position.seq - 1, position.next_sample
+
+
+class RunGate:
+    """Which run a consumer follows. The first run it sees it takes at once; another when
+    that run's start has been announced to it (:meth:`announce`: fpga_sim publishes
+    run/start before the run's first chunk), or once :data:`RESYNC_AFTER` of its
+    messages have come one after another with none of the followed run's between (a
+    run/start this consumer missed). So one forged message of another run neither ends
+    the run nor clears its alerts; it is refused (``other_run``) and counted."""
+
+    def __init__(self, remember: int = 64) -> None:
+        self.run: str | None = None
+        self._announced: deque[str] = deque(maxlen=remember)
+        self._resync = Resync()
+
+    def announce(self, run_id: str) -> None:
+        self._announced.append(run_id)
+
+    def announce_payload(self, payload: bytes) -> bool:
+        """A run/start payload as published: its run announced; False for one that is
+        not a RunStart (nothing announced: the caller counts it)."""
+        from afm_core import messages as m
+
+        try:
+            self.announce(m.decode(payload, expect=m.RunStart).msg.run_id)
+        except m.MessageError:
+            return False
+        return True
+
+    def admit(self, run_id: str, seq: int) -> bool:
+        """Whether a message of ``run_id`` (its ``seq``) is of the followed run, or now
+        makes its run the followed one (then :attr:`run` changes)."""
+        if run_id == self.run:
+            self._resync.clear()
+            return True
+        if self.run is None or run_id in self._announced or self._resync.offer(seq, run_id):
+            self.run = run_id
+            self._resync.clear()
+            return True
+        return False

@@ -63,7 +63,15 @@ OFFLINE_QUEUE = 10_000_000
 BATCHES = ("auto", "live", "time", "full")
 TOPICS = [
     f"{keys.PREFIX}/*/{n}"
-    for n in (keys.RAW, keys.TRUTH, keys.WINDOWS, keys.MODES, keys.ALERTS, "status/inference")
+    for n in (
+        keys.RUN_START,
+        keys.RAW,
+        keys.TRUTH,
+        keys.WINDOWS,
+        keys.MODES,
+        keys.ALERTS,
+        "status/inference",
+    )
 ]
 
 
@@ -251,6 +259,9 @@ class Analysis:
             for out_name, msg, arrays in self.featurizer.process_payload(rec.data, now):
                 if out_name == keys.WINDOWS:
                     self._windows(msg, arrays, now)
+        elif name == keys.RUN_START:  # as the live services hear it: its run is followed
+            self.featurizer.runs.announce_payload(rec.data)
+            self.inference.runs.announce_payload(rec.data)
         elif name == keys.TRUTH:
             self.truth.append(m.decode(rec.data, expect=m.Truth).msg)
         elif name == keys.ALERTS:

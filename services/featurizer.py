@@ -34,6 +34,9 @@ def serve(
     pubs = {
         name: session.publisher(keys.key(instrument, name)) for name in (keys.PERIODS, keys.WINDOWS)
     }
+    session.subscribe(
+        keys.key(instrument, keys.RUN_START), lambda key, payload: announce(node, payload)
+    )
     inbox = session.inbox(keys.key(instrument, keys.RAW), maxsize=inbox_size)
     resume = ResumeFile(instrument, SERVICE)
     node.resumed = resume.load()
@@ -52,6 +55,12 @@ def serve(
         node.counters["publish_us"] += int(1e6 * (time.perf_counter() - t1))
     resume.save(node.position(), force=True)
     return 0
+
+
+def announce(node: FeaturizerNode, payload: bytes) -> None:
+    """Zenoh's thread: a run/start heard (its chunks are followed at once)."""
+    if not node.runs.announce_payload(payload):
+        node.counters["rejected_run_start"] += 1
 
 
 def main(config: FeaturizerConfig, instrument: str, transport: TransportConfig) -> int:

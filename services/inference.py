@@ -72,6 +72,12 @@ def serve(
     rx = Receiver()
     resume = ResumeFile(instrument, SERVICE)
     node.resumed = resume.load()
+
+    def announce(key: str, payload: bytes) -> None:  # Zenoh's thread: a run/start heard
+        if not node.runs.announce_payload(payload):
+            node.counters["rejected_run_start"] += 1
+
+    session.subscribe(keys.key(instrument, keys.RUN_START), announce)
     session.subscribe(keys.key(instrument, keys.WINDOWS), rx.on_sample)
 
     def publish(outputs) -> None:

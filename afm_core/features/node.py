@@ -9,7 +9,9 @@ a chunk that carries no phase falls back to upward crossings of the deflection's
 with hysteresis. A gap in sequence numbers or sample indices restarts the buffer (no
 period spans a gap); a malformed chunk is rejected with a reason and counted.
 
-A chunk is never configuration: one that goes back (``out_of_order``, ``overlap``) or
+A chunk is never configuration: one of another run than the one followed is refused
+(``other_run``) unless that run's run/start was heard or 8 of its chunks come in a row
+(:class:`afm_core.streams.RunGate`); one that goes back (``out_of_order``, ``overlap``) or
 jumps further ahead than the sample clock allows since the last accepted one
 (``implausible``: :func:`afm_core.streams.jump_limit`) is rejected and leaves the
 high-water mark as it was; a stream that keeps arriving, each chunk after the one before,
@@ -38,7 +40,7 @@ from afm_core.features.kernels import (
     upward_crossings,
 )
 from afm_core.features.ring import RingBuffer, RingOverflowError
-from afm_core.streams import Position, Resync, jump_limit, missed_before
+from afm_core.streams import Position, Resync, RunGate, jump_limit, missed_before
 
 Output = tuple[str, m.Message, dict[str, np.ndarray]]
 
@@ -94,6 +96,8 @@ class FeaturizerNode:
         #: where a predecessor of this node stopped (the service hands it over at start):
         #: a restart mid-run counts as missed what came after it, not the whole run
         self.resumed: Position | None = None
+        #: the run followed; the service announces each run/start it hears
+        self.runs = RunGate()
         self._restart_state()
 
     # --- state -------------------------------------------------------------------
@@ -139,6 +143,11 @@ class FeaturizerNode:
 
     def process(self, chunk: m.RawChunk, samples: np.ndarray, t_ns: int) -> list[Output]:
         c = self.config
+        if not self.runs.admit(chunk.run_id, chunk.seq):
+            return self._reject(
+                "other_run",
+                f"a chunk of run {chunk.run_id!r} while {self._run!r} runs, and no run/start of it",
+            )
         if chunk.run_id != self._run:
             self._new_run(chunk.run_id)
             if chunk.seq > 0:  # a run under way: this node started (or restarted) mid-run

@@ -60,9 +60,9 @@ class Instrument:
 
     def wait_counter(self, service: str, name: str, above: int, timeout: float = 30) -> None:
         ok = poll(lambda: self.counter(service, name) > above, timeout, 0.05)
-        assert ok, (
-            f"{service} {name} did not pass {above} in {timeout} s: {self.counter(service, name)}"
-        )
+        with self.listener.lock:
+            counters = self.listener.statuses[service].counters
+        assert ok, f"{service} {name} did not pass {above} in {timeout} s: {counters}"
 
     def still_serving(self) -> None:
         """Periods, windows and analysed windows all grow again."""
@@ -119,7 +119,10 @@ def test_one_windows_message_far_ahead_is_refused_and_modes_flow(instrument) -> 
     msg, arrays = inst.last("windows")
     forged = dict(arrays, period_index=arrays["period_index"] + 2**61)
     before = inst.counter("inference", "rejected_implausible")
-    inst.pub[keys.WINDOWS].put(m.encode(msg.model_copy(update={"seq": msg.seq + 50}), forged))
+    # seq well ahead of what inference took (this listener may lag it by many messages),
+    # within what the drive allows: the periods alone are what is implausible
+    ahead = msg.model_copy(update={"seq": msg.seq + 2000})
+    inst.pub[keys.WINDOWS].put(m.encode(ahead, forged))
     inst.wait_counter("inference", "rejected_implausible", before)
     inst.still_serving()
 

@@ -412,3 +412,30 @@ def test_a_node_that_was_descheduled_takes_the_fresh_chunk_after_its_stale_ones(
     node.process_payload(bytes(m.encode(fresh, arrays)), s5 + 1_000_000)
     c = node.counters
     assert c.get("rejected", 0) == 0 and c["gaps"] == 1, c
+
+
+def test_a_chunk_of_another_run_is_refused_unless_its_start_was_heard(small_table) -> None:
+    """One forged chunk with another run id used to restart the buffer twice and reset
+    every consumer's run; a run whose run/start was heard is taken at once, one whose
+    run/start was missed after RESYNC_AFTER chunks in a row."""
+    from afm_core.streams import RESYNC_AFTER
+
+    plan, table = small_table
+    payloads = raw_payloads(table, plan, n_chunks=20)
+    node = FeaturizerNode()
+    run(node, payloads[:4])
+
+    def of_run(i: int, run_id: str) -> bytes:
+        msg, arrays, _ = payloads[i]
+        return bytes(m.encode(msg.model_copy(update={"run_id": run_id}), arrays))
+
+    node.process_payload(of_run(4, "forged"), 0)
+    run(node, payloads[4:6])
+    c = node.counters
+    assert c["rejected_other_run"] == 1 and c["gaps"] == 0 and node.run_id == "run1"
+    node.runs.announce("next")
+    node.process_payload(of_run(6, "next"), 0)
+    assert node.run_id == "next" and c["rejected_other_run"] == 1
+    for i in range(7, 7 + RESYNC_AFTER):  # a run whose start this node missed
+        node.process_payload(of_run(i, "missed"), 0)
+    assert node.run_id == "missed" and c["rejected_other_run"] == RESYNC_AFTER

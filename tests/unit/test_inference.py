@@ -401,6 +401,7 @@ def test_a_node_started_mid_run_counts_what_it_never_saw(node_of) -> None:
     node = node_of(batch=1)
     node.process_payload(windows_payload(7, [700]), 0)
     node.process_payload(windows_payload(8, [800]), 0)
+    node.runs.announce("run2")  # its run/start was heard
     node.process_payload(windows_payload(0, [0], run_id="run2"), 0)
     assert node.counters["messages_before_join"] == 7
     assert node.counters["windows_in"] == 3 and node.counters.get("gaps_seq", 0) == 0
@@ -442,6 +443,10 @@ def test_alerts_from_windows_reset_by_a_gap_and_a_new_run(node_of) -> None:
     for i in range(9, 12):
         feed(i, 10 * i, 0.5)  # the next three windows re-establish it
     assert [a.transition for a in alerts if a.mode == 2][-1] == "onset"
+    feed(0, 0, 0.5, run="forged")  # another run without its run/start: refused, no clear
+    assert [a.transition for a in alerts if a.mode == 2][-1] == "onset"
+    assert node.counters["rejected_other_run"] == 1
+    node.runs.announce("run2")
     feed(0, 0, 0.5, run="run2")  # a new run: cleared, under the old run's id
     last = [a for a in alerts if a.mode == 2][-1]
     assert (last.transition, last.cause, last.run_id) == ("clear", "run_change", "run1")
