@@ -201,3 +201,17 @@ def test_a_long_sweep_is_computed_off_the_loop_and_can_be_cancelled(instrument) 
     assert not inst.control(command="cancel").ok  # nothing left to cancel
     assert inst.control(command="start").ok
     inst.still_serving()
+
+
+def test_one_raw_chunk_of_another_run_ends_nothing(instrument) -> None:
+    """A raw chunk with another run id used to restart the featurizer's run twice and,
+    through its windows, reset inference's (clearing every active mode)."""
+    inst = instrument
+    real = inst.last("raw")
+    forged = real.model_copy(update={"run_id": "forged-run", "seq": real.seq + 1})
+    before = inst.counter("featurizer", "rejected_other_run")
+    resets = inst.counter("inference", "resets_run_change")
+    inst.pub[keys.RAW].put(m.encode(forged, {"samples": np.zeros(real.n_samples, np.int16)}))
+    inst.wait_counter("featurizer", "rejected_other_run", before)
+    inst.still_serving()
+    assert inst.counter("inference", "resets_run_change") == resets
