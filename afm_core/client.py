@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from collections.abc import Callable, Iterator
 
 from afm_core import keys
@@ -94,11 +95,24 @@ class AlertClient:
 
     def state(self, timeout: float = 10.0) -> m.ControlReply:
         """The instrument's state (fpga_sim's read-only ``state`` queryable, which a
-        controller's access rules allow where they deny ``control``)."""
-        replies = self.session.query(keys.key(self.instrument, keys.STATE), b"", timeout=timeout)
-        if not replies:
-            raise TimeoutError(f"no instrument answered on {keys.STATE} in {timeout} s")
-        return m.ControlReply.model_validate_json(replies[0])
+        controller's access rules allow where they deny ``control``). Asked again until
+        ``timeout``: a client just opened has no route to the instrument for its first
+        moments (a single query then finds nobody), nor has one whose instrument is still
+        starting. TimeoutError if none answered by then."""
+        key = keys.key(self.instrument, keys.STATE)
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            replies = self.session.query(key, b"", timeout=max(min(left, 1.0), 0.05))
+            if replies:
+                return m.ControlReply.model_validate_json(replies[0])
+            if deadline - time.monotonic() <= 0 or self._closed.is_set():
+                raise TimeoutError(f"no instrument answered on {key} in {timeout} s")
+            self._closed.wait(min(0.1, max(deadline - time.monotonic(), 0)))
+
+    def connected(self) -> bool:
+        """Whether this client's session has a link to anything (a router or a peer)."""
+        return bool(self.session.links())
 
     def close(self) -> None:
         """Stop iterating; close the session if this client opened it."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import signal
 import sys
 import threading
@@ -23,6 +24,14 @@ from afm_core.transport import (
 )
 
 log = logging.getLogger("afm")
+
+
+def raw_policy(value: str) -> str:
+    """Which raw chunks a recording keeps: all, off, or every:N (those with seq % N == 0).
+    The recorder and ``afm up`` (before it starts anything) check it the same way."""
+    if value in ("all", "off") or re.fullmatch(r"every:[1-9][0-9]*", value):
+        return value
+    raise ValueError(f"raw recording must be all, off or every:N (N >= 1), not {value!r}")
 
 
 class RejectLog:

@@ -361,9 +361,16 @@ class FpgaSim:
         self.counters["sweeps_in_force"] += 1
 
     def gauges(self) -> dict[str, float]:
-        """Status gauges: the pending sweep's progress (absent when none)."""
+        """Status gauges: the sample rate it should keep, the drive frequency now (while a
+        run plays) and a pending sweep's progress (absent when none)."""
+        out = {"sample_rate_hz": self.settings.adc.sample_rate_hz}
+        emu = self.emu
+        if emu is not None and self.state == "running":
+            out["drive_frequency_hz"] = emu.frequency_hz()
         job = self.job
-        return {} if job is None else {"sweep_progress": job.progress}
+        if job is not None:
+            out["sweep_progress"] = job.progress
+        return out
 
     # --- runs ----------------------------------------------------------------------
     def start_run(self) -> None:
@@ -630,27 +637,68 @@ def settings_from_args(args: argparse.Namespace) -> FpgaSimSettings:
     )
 
 
+class _Starting:
+    """What status says while the sweep's orbits are computed, before the service is
+    built (a minute for a long sweep: afm up shows the progress)."""
+
+    def __init__(self, steps: int) -> None:
+        self.steps, self.done = steps, 0
+        self.svc: FpgaSim | None = None
+
+    def step(self, n: int) -> None:
+        self.done += n
+
+    def counters(self) -> Counter[str]:
+        return self.svc.counters if self.svc is not None else Counter()
+
+    def state(self) -> str:
+        return self.svc.state if self.svc is not None else "computing orbits"
+
+    def run_id(self) -> str:
+        return self.svc.run_id if self.svc is not None else ""
+
+    def gauges(self) -> dict[str, float]:
+        if self.svc is not None:
+            return self.svc.gauges()
+        return {"orbits_progress": self.done / max(self.steps, 1)}
+
+
 def main(settings: FpgaSimSettings, transport: TransportConfig, quiet: bool = False) -> int:
     stopper = Stopper()
-    try:
-        table = compute_table(settings, quiet)
-    except ValueError as exc:
-        print(f"fpga_sim: error: the sweep cannot be played: {exc}", file=sys.stderr)
-        return 2
-    if stopper.stopped:
-        return 0
-    with Session(transport) as session:
-        svc = FpgaSim(settings, session, Pacer(settings.pace), table)
-        with StatusBeat(
+    steps = check_sweep(settings.sim, settings.adc, settings.sweep, settings.sweep_budget)
+    starting = _Starting(steps)
+    progress = None
+    if not quiet:
+        from afm_core.cli import progress_bars
+
+        bar = progress_bars(False)("steady orbits", steps)
+
+        def progress(n: int) -> None:
+            starting.step(n)
+            if bar is not None:
+                bar(n)
+
+    with (
+        Session(transport) as session,
+        StatusBeat(
             session,
             settings.instrument,
             SERVICE,
-            lambda: svc.counters,
-            lambda: svc.state,
-            lambda: svc.run_id,
-            gauges=svc.gauges,
-        ):
-            return svc.serve(stopper)
+            starting.counters,
+            starting.state,
+            starting.run_id,
+            gauges=starting.gauges,
+        ),
+    ):
+        try:
+            table = compute_table(settings, quiet=True, progress=progress or starting.step)
+        except ValueError as exc:
+            print(f"fpga_sim: error: the sweep cannot be played: {exc}", file=sys.stderr)
+            return 2
+        if stopper.stopped:
+            return 0
+        starting.svc = svc = FpgaSim(settings, session, Pacer(settings.pace), table)
+        return svc.serve(stopper)
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -59,6 +59,7 @@ from services._runner import (
     StatusBeat,
     Stopper,
     add_transport_args,
+    raw_policy,
     service_cli,
 )
 
@@ -92,9 +93,7 @@ class RecorderSettings(BaseModel):
     @field_validator("raw")
     @classmethod
     def _raw(cls, v: str) -> str:
-        if v in ("all", "off") or re.fullmatch(r"every:[1-9][0-9]*", v):
-            return v
-        raise ValueError(f"--raw must be all, off or every:N, not {v!r}")
+        return raw_policy(v)
 
     def policies(self) -> dict[str, mcap_io.ChunkPolicy]:
         return {

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import json
 import logging
 import os
 import signal
@@ -32,8 +33,9 @@ from pathlib import Path
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.security import SecureDir, init_secure_dir
+from afm_core.sim.params import PRESETS
 from afm_core.transport import DEFAULT_PORT, Session, TransportConfig, port_holder, port_in_use
-from services._runner import Stopper, setup_logging
+from services._runner import Stopper, raw_policy, setup_logging
 
 log = logging.getLogger("afm.up")
 BACKOFF_S = (1.0, 2.0, 5.0, 10.0)
@@ -231,6 +233,7 @@ class StatusLine:
         self.latest: dict[str, m.Status] = {}
         self.pids: set[int] | None = None  # None: every sender's
         self.foreign: set[tuple[str, float | None]] = set()  # the senders left out
+        self._hinted = False
 
     def keep_only(self, pids: set[int]) -> None:
         with self.lock:
@@ -257,44 +260,107 @@ class StatusLine:
         return f is not None and f.state == "running"
 
     def line(self, kids: list[Child]) -> str:
+        """One line of at most about 100 columns: the drive frequency and the sample rate
+        against its target with the share overrun at the source; the featurizer's windows
+        a second and the share lost on the way; the share of windows inference analysed
+        and its latency; the mode states; the recorder; bad input and restarts when any.
+        Shares are of the run so far (a rate of one second flickers)."""
         with self.lock:
-            f = self.latest.get("fpga_sim")
-            z = self.latest.get("featurizer")
-            i = self.latest.get("inference")
-            r = self.latest.get("recorder")
-        parts = []
-        if f:
-            msps = f.rates.get("samples_published", 0) / 1e6
-            overruns = f.counters.get("overruns", 0)
-            parts.append(f"fpga_sim {f.state} {msps:6.1f} MS/s overruns {overruns}")
-        if z:
+            f, z, i, r = (
+                self.latest.get(n) for n in ("fpga_sim", "featurizer", "inference", "recorder")
+            )
+        parts: list[str] = []
+        if f is None:
+            return "waiting for the services: " + self.waiting(kids)
+        if f.state == "running":
+            c, g = f.counters, f.gauges
+            target = g.get("sample_rate_hz", 0) / 1e6
+            sent = c.get("samples_published", 0)
+            ovr = _share(c.get("overrun_samples", 0), sent + c.get("overrun_samples", 0))
+            parts.append(
+                f"{g.get('drive_frequency_hz', 0) / 1e3:.2f}kHz "
+                f"{f.rates.get('samples_published', 0) / 1e6:.0f}/{target:.0f}MS/s ovr {ovr}"
+            )
+        else:
+            parts.append(f"fpga_sim {_state(f)}")
+        if z is not None:
             c = z.counters
-            parts.append(
-                f"featurizer {z.rates.get('periods_out', 0) / 1e3:6.1f} k periods/s "
-                f"{z.rates.get('windows_out', 0):6.0f} windows/s gaps {c.get('gaps', 0)} "
-                f"rejected {c.get('rejected', 0)}"
+            lost = _share(
+                c.get("windows_lost", 0), c.get("windows_out", 0) + c.get("windows_lost", 0)
             )
-        if i:
+            parts.append(f"win {z.rates.get('windows_out', 0):.0f}/s lost {lost}")
+        if i is not None:
             c, g = i.counters, i.gauges
-            flags = " ".join(
-                f"m{mode} {'ON' if g.get(f'mode{mode}_active') else 'off'}" for mode in (2, 3)
-            )
+            analysed = c.get("windows_analysed", 0) / max(c.get("windows_in", 0), 1)
+            parts.append(f"anl {100 * analysed:.0f}% p99 {g.get('latency_p99_ms', 0):.0f}ms")
             parts.append(
-                f"inference {i.rates.get('windows_analysed', 0):6.0f} windows/s "
-                f"dropped {c.get('dropped', 0)} rejected {c.get('rejected', 0)} "
-                f"p99 {g.get('latency_p99_ms', 0):.1f} ms {flags}"
+                " ".join(
+                    f"m{mode} {'ON' if g.get(f'mode{mode}_active') else 'off'}" for mode in (2, 3)
+                )
             )
-        if r:  # a recorder that cannot write must not look healthy
+        if r is not None:  # a recorder that cannot write must not look healthy
             c = r.counters
             dropped = c.get("dropped_buffer_full", 0) + c.get("dropped_write_error", 0)
-            parts.append(
-                f"recorder {r.rates.get('written_bytes', 0) / 1e6:6.1f} MB/s dropped {dropped} "
-                f"write errors {c.get('write_errors', 0)}"
-                + ("" if r.state == "recording" else f" ({r.state})")
-            )
+            rec = f"rec {r.rates.get('written_bytes', 0) / 1e6:.0f}MB/s"
+            if dropped:
+                rec += f" dropped {dropped}"
+            if c.get("write_errors", 0):
+                rec += f" write errors {c['write_errors']}"
+            if r.state != "recording":
+                rec += f" ({r.state})"
+            parts.append(rec)
+        rejected = sum(st.counters.get("rejected", 0) for st in (z, i) if st is not None)
+        if rejected:
+            parts.append(f"rejected {rejected}")
         restarts = sum(k.restarts for k in kids)
-        parts.append(f"restarts {restarts}")
-        return " | ".join(parts) if len(parts) > 1 else "waiting for the services..."
+        if restarts:
+            parts.append(f"restarts {restarts}")
+        return "  ".join(parts)
+
+    def hint(self) -> str | None:
+        """Once a run: why a loaded machine's line looks like a fault (inference analyses
+        a small share of the windows), said once, not every second."""
+        if self._hinted:
+            return None
+        with self.lock:
+            i = self.latest.get("inference")
+        if i is None or i.counters.get("windows_in", 0) < 5000:
+            return None
+        share = i.counters.get("windows_analysed", 0) / i.counters["windows_in"]
+        if share >= 0.5:
+            return None
+        self._hinted = True
+        return (
+            f"inference analyses {100 * share:.0f}% of the windows: this machine is slower "
+            "than the stream (the oldest windows are dropped, counted; alerts follow the "
+            "newest); docs/realtime.md has what this machine sustains"
+        )
+
+    def waiting(self, kids: list[Child]) -> str:
+        """Start-up: each child's state as its status says (or that none came yet)."""
+        with self.lock:
+            latest = dict(self.latest)
+        return ", ".join(
+            f"{k.name} {_state(latest[k.name]) if k.name in latest else 'starting'}"
+            for k in kids
+            if k.name != "router"
+        )
+
+    def as_json(self) -> str:
+        """For machines (``--status json``): every child's latest status, one line."""
+        with self.lock:
+            latest = dict(self.latest)
+        return json.dumps({name: json.loads(st.model_dump_json()) for name, st in latest.items()})
+
+
+def _share(part: float, whole: float) -> str:
+    return f"{100 * part / whole:.1f}%" if whole else "-"
+
+
+def _state(st: m.Status) -> str:
+    if st.state == "computing orbits":
+        return f"computing orbits {100 * st.gauges.get('orbits_progress', 0):.0f}%"
+    return st.state
 
 
 def main(args: argparse.Namespace) -> int:
@@ -335,10 +401,23 @@ def main(args: argparse.Namespace) -> int:
             failed = [k for k in kids if k.failed]
             if failed:
                 break
-            print(status.line(kids), file=sys.stderr if args.quiet else sys.stdout, flush=True)
+            out = sys.stderr if args.quiet else sys.stdout
+            print(
+                status.as_json() if args.status == "json" else status.line(kids),
+                file=out,
+                flush=True,
+            )
+            hint = status.hint()
+            if hint:
+                print(f"afm up: {hint}", file=sys.stderr, flush=True)
             stopper.wait(1.0)
+    t_stop = time.monotonic()
+    alive = [k.name for k in kids if k.proc is not None and k.proc.poll() is None]
+    if alive:
+        print(f"afm up: stopping {', '.join(reversed(alive))}...", file=sys.stderr, flush=True)
     codes = {k.name: k.stop() for k in reversed(kids)}
     log.info("stopped: %s", codes)
+    print(f"afm up: stopped in {time.monotonic() - t_stop:.1f} s", file=sys.stderr, flush=True)
     if failed:
         for k in failed:
             print(f"afm up: error: {k.name} {k.failed}; stopped everything", file=sys.stderr)
@@ -355,6 +434,14 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _raw_policy(value: str) -> str:
+    """--record-raw, checked before anything starts, as the recorder checks it."""
+    try:
+        return raw_policy(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="afm up",
@@ -369,12 +456,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="loopback port fpga_sim listens on (default: %(default)s)",
     )
     p.add_argument("-i", "--instrument", default=keys.DEFAULT_INSTRUMENT)
-    p.add_argument("--preset", default="dataset1", help="simulator preset (default: %(default)s)")
+    p.add_argument(
+        "--preset",
+        default="dataset1",
+        choices=sorted(PRESETS),
+        help="simulator preset (default: %(default)s)",
+    )
     p.add_argument("--y", type=float, help="drive amplitude (default: the preset's)")
     p.add_argument("--pace", choices=["realtime", "max"], default="realtime")
     p.add_argument("--record", metavar="DIR", help="also record every key to MCAP files in DIR")
     p.add_argument(
         "--record-raw",
+        type=_raw_policy,
         default="all",
         metavar="all|off|every:N",
         help="which raw chunks --record keeps (default: %(default)s; 250 MS/s of raw is "
@@ -417,6 +510,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=60.0,
         metavar="S",
         help="seconds (default: %(default)s)",
+    )
+    p.add_argument(
+        "--status",
+        choices=["text", "json"],
+        default="text",
+        help="a line for people (default) or every service's latest status as one JSON "
+        "line a second, for machines",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="status lines to stderr")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])

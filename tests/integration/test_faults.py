@@ -156,7 +156,7 @@ def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
     out.seek(0), err.seek(0)
     lines, log = out.read().strip().splitlines(), err.read()
     assert proc.returncode == 0, log[-4000:]
-    status_lines = [line for line in lines if "| restarts " in line]  # not the recorder's
+    status_lines = [line for line in lines if "MS/s" in line]  # not the recorder's summary
     assert status_lines and "restarts 4" in status_lines[-1], lines[-3:]
     assert log.count("restarting in") == 4, log[-4000:]
     assert "Traceback" not in log, log[-4000:]

@@ -6,6 +6,7 @@ import json
 import signal
 import subprocess
 import threading
+import time
 from collections import Counter
 
 import numpy as np
@@ -198,3 +199,23 @@ def test_malformed_payloads_over_the_wire_are_counted_and_survived(pipeline) -> 
     assert listener.wait_for(lambda s: len(s.periods) > 0, 30)
     for proc in procs.values():
         assert stop(proc) == 0
+
+
+def test_alert_client_state_waits_for_an_instrument_still_starting() -> None:
+    """A controller started before the instrument: state() asks again within its timeout
+    (a single query found nobody and raised TimeoutError in the first seconds)."""
+    from afm_core.client import AlertClient
+
+    ep = free_endpoint()
+    client = AlertClient(TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"]))
+    fpga = None
+    try:
+        t0 = time.monotonic()
+        fpga = start(stream_commands(ep, SWEEP, 131072)["fpga_sim"])
+        reply = client.state(timeout=90)
+        assert reply.ok and reply.state == "idle", reply
+        assert time.monotonic() - t0 > 0.5  # it did have to wait for fpga_sim
+    finally:
+        client.close()
+        if fpga is not None:
+            assert stop(fpga) == 0

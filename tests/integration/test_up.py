@@ -17,6 +17,9 @@ from afm_core.transport import port_holder, port_in_use
 from tests.helpers import poll
 from tests.integration.test_stream import free_endpoint
 
+#: a line of a running pipeline: drive frequency, sample rate against its target, overruns
+RUNNING = re.compile(r"^\d+\.\d\dkHz \d+/\d+MS/s ovr [\d.]+%")
+
 
 def _port() -> str:
     return free_endpoint().rsplit(":", 1)[1]
@@ -31,14 +34,17 @@ def test_up_runs_the_pipeline_and_stops_cleanly() -> None:
     )
     assert out.returncode == 0, out.stderr
     lines = out.stdout.strip().splitlines()
-    assert any("fpga_sim running" in line and "featurizer" in line for line in lines), lines
-    last = [line for line in lines if "featurizer" in line][-1]
-    assert "rejected 0" in last and "restarts 0" in last, last
-    # Gaps are counted, never silent, but not always 0: with Zenoh's shared-memory
+    assert any(line.startswith("waiting for the services: fpga_sim") for line in lines), lines
+    running = [line for line in lines if RUNNING.search(line)]
+    assert running, lines
+    last = running[-1]
+    # one line a person reads at 100 columns: no bad input, no restart to report. Loss is
+    # counted, never silent, but not always 0 (lost x.x%): with Zenoh's shared-memory
     # transport a chunk whose receiver is descheduled for over ~100 ms is invalidated by
-    # the sender's watchdog and dropped (eclipse-zenoh/zenoh#2628); on a loaded 2-core
-    # machine that happens about once in a 12 s run.
-    assert re.search(r"gaps \d+ ", last), last
+    # the sender's watchdog and dropped (eclipse-zenoh/zenoh#2628)
+    assert len(last) <= 100 and "rejected" not in last and "restarts" not in last, last
+    assert re.search(r"win \d+/s lost [\d.]+%  anl \d+% p99 \d+ms  m2 (ON|off) m3", last), last
+    assert "afm up: stopped in" in out.stderr, out.stderr
 
 
 def test_a_killed_service_is_restarted_and_counted() -> None:
@@ -151,7 +157,7 @@ def test_a_killed_up_takes_its_children_with_it(tmp_path) -> None:
 
         def running() -> bool:
             out.seek(0)
-            return "fpga_sim running" in out.read()
+            return any(RUNNING.search(line) for line in out.read().splitlines())
 
         assert poll(running, 120, 0.2), (
             f"the pipeline never ran: {(tmp_path / 'up.err').read_text()}"
@@ -221,56 +227,107 @@ def test_a_service_whose_listen_endpoint_is_taken_says_so_in_one_line() -> None:
     ], out.stderr
 
 
+def _status(service: str, pid: int | None = None, state: str = "running", **fields) -> bytes:
+    gauges = {} if pid is None else {"pid": float(pid)}
+    gauges.update(fields.pop("gauges", {}))
+    msg = m.Status.make(
+        instrument="sim0",
+        run_id="r",
+        seq=0,
+        t_ns=1,
+        service=service,
+        state=state,
+        uptime_s=1.0,
+        counters=fields.pop("counters", {}),
+        rates=fields.pop("rates", {}),
+        gauges=gauges,
+    )
+    return m.encode(msg)
+
+
+#: a loaded machine at 250 MS/s, the worst of every field (a line must still fit)
+BUSY = {
+    "fpga_sim": dict(
+        counters={"samples_published": 10**11, "overrun_samples": 10**8},
+        rates={"samples_published": 242e6},
+        gauges={"sample_rate_hz": 250e6, "drive_frequency_hz": 177_600.0},
+    ),
+    "featurizer": dict(
+        counters={"windows_out": 10**6, "windows_lost": 12345},
+        rates={"windows_out": 1660.0},
+    ),
+    "inference": dict(
+        counters={"windows_in": 10**6, "windows_analysed": 120_000},
+        gauges={"latency_p99_ms": 1205.0, "mode2_active": 1.0, "mode3_active": 0.0},
+    ),
+}
+
+
 def test_status_line_shows_only_its_own_children() -> None:
     from services.up import StatusLine
 
-    def status(service: str, pid: int | None, dropped: int) -> bytes:
-        gauges = {} if pid is None else {"pid": float(pid)}
-        msg = m.Status.make(
-            instrument="sim0",
-            run_id="r",
-            seq=0,
-            t_ns=1,
-            service=service,
-            state="running",
-            uptime_s=1.0,
-            counters={"dropped": dropped},
-            rates={},
-            gauges=gauges,
-        )
-        return m.encode(msg)
-
     line = StatusLine()
-    line.keep_only({101, 102})
-    line.on_status("afm/sim0/status/inference", status("inference", 101, 1))
-    line.on_status("afm/sim0/status/inference", status("inference", 999, 882))  # an orphan's
-    line.on_status("afm/sim0/status/inference", status("inference", None, 7))  # no pid
-    assert line.latest["inference"].counters["dropped"] == 1
-    assert "dropped 1 " in line.line([])
+    line.keep_only({100, 101, 102})
+    line.on_status("afm/sim0/status/fpga_sim", _status("fpga_sim", 100, **BUSY["fpga_sim"]))
+    inf = BUSY["inference"]
+    line.on_status("afm/sim0/status/inference", _status("inference", 101, **inf))
+    orphan = {**inf, "counters": {"windows_in": 100, "windows_analysed": 100}}
+    line.on_status("afm/sim0/status/inference", _status("inference", 999, **orphan))
+    line.on_status("afm/sim0/status/inference", _status("inference", None, **orphan))  # no pid
+    assert line.latest["inference"].counters["windows_analysed"] == 120_000
+    assert "anl 12% p99 1205ms" in line.line([]), line.line([])
     assert line.foreign == {("inference", 999.0), ("inference", None)}
     line.keep_only({999})  # its child restarted under that pid
-    line.on_status("afm/sim0/status/inference", status("inference", 999, 882))
-    assert line.latest["inference"].counters["dropped"] == 882
+    line.on_status("afm/sim0/status/inference", _status("inference", 999, **orphan))
+    assert line.latest["inference"].counters["windows_analysed"] == 100
+
+
+def test_status_line_fits_100_columns_and_says_what_a_person_needs() -> None:
+    from services.up import Child, StatusLine
+
+    line = StatusLine()
+    kids = [Child(n, []) for n in ("fpga_sim", "featurizer", "inference", "recorder")]
+    assert line.line(kids) == (
+        "waiting for the services: fpga_sim starting, featurizer starting, inference "
+        "starting, recorder starting"
+    )
+    line.on_status(
+        "afm/sim0/status/fpga_sim",
+        _status("fpga_sim", state="computing orbits", gauges={"orbits_progress": 0.45}),
+    )
+    assert line.line(kids).startswith("fpga_sim computing orbits 45%")
+    for name, fields in BUSY.items():
+        line.on_status(f"afm/sim0/status/{name}", _status(name, **fields))
+    rec = {"rates": {"written_bytes": 24e6}}
+    line.on_status("afm/sim0/status/recorder", _status("recorder", state="recording", **rec))
+    usual = line.line(kids)
+    assert len(usual) <= 100, usual
+    rec["counters"] = {"dropped_buffer_full": 12}  # and now every optional field
+    line.on_status("afm/sim0/status/recorder", _status("recorder", state="recording", **rec))
+    bad = {**BUSY["featurizer"], "counters": {**BUSY["featurizer"]["counters"], "rejected": 80}}
+    line.on_status("afm/sim0/status/featurizer", _status("featurizer", **bad))
+    kids[1].restarts = 2
+    text = line.line(kids)
+    assert text == (
+        "177.60kHz 242/250MS/s ovr 0.1%  win 1660/s lost 1.2%  anl 12% p99 1205ms  "
+        "m2 ON m3 off  rec 24MB/s dropped 12  rejected 80  restarts 2"
+    ), text
+    import json
+
+    assert json.loads(line.as_json())["inference"]["counters"]["windows_analysed"] == 120_000
 
 
 def test_status_line_shows_a_recorder_that_cannot_write() -> None:
     """Row 6 of the report: on a full disk the terminal looked healthy."""
     from services.up import StatusLine
 
-    msg = m.Status.make(
-        instrument="sim0",
-        run_id="r",
-        seq=0,
-        t_ns=1,
-        service="recorder",
-        state="write failing: [Errno 28] No space left on device",
-        uptime_s=1.0,
-        counters={"dropped_write_error": 120, "dropped_buffer_full": 3, "write_errors": 4},
-        rates={"written_bytes": 0.0},
-        gauges={},
-    )
     line = StatusLine()
-    line.on_status("afm/sim0/status/recorder", m.encode(msg))
+    line.on_status("afm/sim0/status/fpga_sim", _status("fpga_sim", **BUSY["fpga_sim"]))
+    rec = {
+        "counters": {"dropped_write_error": 120, "dropped_buffer_full": 3, "write_errors": 4},
+        "rates": {"written_bytes": 0.0},
+    }
+    state = "write failing: [Errno 28] No space left on device"
+    line.on_status("afm/sim0/status/recorder", _status("recorder", state=state, **rec))
     text = line.line([])
-    assert "recorder    0.0 MB/s dropped 123 write errors 4" in text, text
-    assert "No space left on device" in text
+    assert "rec 0MB/s dropped 123 write errors 4 (write failing: [Errno 28]" in text, text
