@@ -434,6 +434,13 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
+#: raw chunks afm up records by default: one in ten, 50 MB/s of 250 MS/s. Measured with
+#: `afm bench record` on the 2-core machine this was built on (three rounds): the disk took
+#: 83-254 MB/s written and fsynced while the recorder ran, the recorder a median 186 MB/s,
+#: and all of raw (500 MB/s) lost 1 823-2 344 of 3 814 chunks in two rounds of three.
+RECORD_RAW = "every:10"
+
+
 def _raw_policy(value: str) -> str:
     """--record-raw, checked before anything starts, as the recorder checks it."""
     try:
@@ -468,10 +475,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--record-raw",
         type=_raw_policy,
-        default="all",
+        default=RECORD_RAW,
         metavar="all|off|every:N",
-        help="which raw chunks --record keeps (default: %(default)s; 250 MS/s of raw is "
-        "500 MB/s of disk)",
+        help="which raw chunks --record keeps (default: %(default)s, 50 MB/s: all of 250 MS/s "
+        "is 500 MB/s, more than a disk here sustains; see docs/recording.md)",
     )
     p.add_argument(
         "--duration",
