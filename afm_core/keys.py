@@ -33,6 +33,25 @@ MODES = "modes"
 ALERTS = "alerts"
 STATUS = "status"
 
+#: the message schema each key carries (every status/<service> carries afm.Status; the
+#: control and state queryables answer with afm.ControlReply). Binary ones are frames
+#: (afm_core/messages.py: "AFMB", header JSON, arrays, checksum); the rest JSON
+SCHEMAS = {
+    RAW: "afm.RawChunk",
+    TRUTH: "afm.Truth",
+    RUN_START: "afm.RunStart",
+    RUN_STOP: "afm.RunStop",
+    CONTROL: "afm.ControlReply",
+    STATE: "afm.ControlReply",
+    PERIODS: "afm.PeriodScalars",
+    WINDOWS: "afm.PeriodWindows",
+    PRED: "afm.Forecast",
+    MODES: "afm.Modes",
+    ALERTS: "afm.Alert",
+    STATUS: "afm.Status",
+}
+BINARY = frozenset({RAW, PERIODS, WINDOWS, PRED})
+
 DEFAULT_INSTRUMENT = "sim0"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
@@ -67,3 +86,15 @@ def name_of(key_expr: str) -> tuple[str, str]:
     if len(parts) != 3 or parts[0] != PREFIX:
         raise ValueError(f"not an {PREFIX}/<instrument>/<name> key: {key_expr!r}")
     return parts[1], parts[2]
+
+
+def schema_of(key_expr: str) -> tuple[str, bool] | None:
+    """(schema name, binary frame?) of what a concrete key carries; None for a key not
+    ours or a name this table does not know."""
+    try:
+        name = name_of(key_expr)[1]
+    except ValueError:
+        return None
+    top = STATUS if name.startswith(STATUS + "/") else name
+    schema = SCHEMAS.get(top)
+    return None if schema is None else (schema, top in BINARY)

@@ -668,12 +668,27 @@ def _checked(d: Decoded, expect: type[Message] | None) -> Decoded:
     return d
 
 
+#: the JSON Schema dialect pydantic writes
+JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
+
+
 def json_schemas() -> dict[str, dict]:
-    """The JSON Schema of every message (and the control request/reply), by name."""
-    out = {cls.SCHEMA: cls.model_json_schema() for cls in BY_SCHEMA.values()}
-    out["afm.ControlRequest"] = ControlRequest.model_json_schema()
-    out["afm.ControlReply"] = ControlReply.model_json_schema()
-    return out
+    """The JSON Schema of every message (and the control request/reply), by name: each
+    says its dialect (``$schema``), names itself (``$id`` ``urn:modewatch:schema:<name>``,
+    ``title`` the schema name that messages and Zenoh encodings carry). For a binary
+    frame it is the schema of its JSON header (the frame: docs/live.md)."""
+    models = {cls.SCHEMA: cls for cls in BY_SCHEMA.values()}
+    models["afm.ControlRequest"] = ControlRequest
+    models["afm.ControlReply"] = ControlReply
+    return {
+        name: {
+            "$schema": JSON_SCHEMA_DIALECT,
+            "$id": f"urn:modewatch:schema:{name}",
+            **model.model_json_schema(),
+            "title": name,
+        }
+        for name, model in models.items()
+    }
 
 
 SCHEMA_DIR = Path(__file__).with_name("schemas")

@@ -37,6 +37,8 @@ from typing import Annotated, Literal
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
+from afm_core import keys
+
 log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 7447
@@ -231,6 +233,19 @@ class TransportConfig(BaseModel):
     ] = 256
 
 
+def encoding_of(key: str) -> zenoh.Encoding:
+    """What a key's samples are, for any Zenoh client: ``application/json;afm.Alert`` for
+    JSON messages, ``application/octet-stream;afm.RawChunk`` for binary frames (the schema
+    after the ';' is the message type: ``afm_core/schemas/<it>.json``), the default
+    ``zenoh/bytes`` for a key this project does not define."""
+    known = keys.schema_of(key)
+    if known is None:
+        return zenoh.Encoding.ZENOH_BYTES
+    schema, binary = known
+    base = zenoh.Encoding.APPLICATION_OCTET_STREAM if binary else zenoh.Encoding.APPLICATION_JSON
+    return base.with_schema(schema)
+
+
 def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     conf = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(cfg.mode))
@@ -239,6 +254,11 @@ def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    # every sample carries its publisher's timestamp (Zenoh's HLC: NTP64 time and the
+    # session id), so a client need not trust the payload's t_ns alone
+    conf.insert_json5(
+        "timestamping/enabled", json.dumps({"router": True, "peer": True, "client": True})
+    )
     # a DROP put waits at most this long for room in a link's queue (Zenoh's defaults,
     # 1 ms and 50 ms for a fragmented message, would let a slow link stall the clock)
     drop = "transport/link/tx/queue/congestion_control/drop"
@@ -334,25 +354,17 @@ class Session:
     def publisher(self, key: str, reliable: bool = True, block: bool = True) -> Publisher:
         """RELIABLE + BLOCK by default; ``block=False``: RELIABLE + DROP, a put that never
         waits for a slow link beyond ``DROP_WAIT_US`` (what it cannot queue is dropped for
-        that link only); ``reliable=False`` is best effort with DROP."""
+        that link only); ``reliable=False`` is best effort with DROP. Every sample carries
+        the encoding of what the key holds (:func:`encoding_of`)."""
         if reliable and not block:
-            pub = self._z.declare_publisher(
-                key,
-                congestion_control=zenoh.CongestionControl.DROP,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
+            qos = (zenoh.CongestionControl.DROP, zenoh.Reliability.RELIABLE)
         elif reliable:
-            pub = self._z.declare_publisher(
-                key,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
+            qos = (zenoh.CongestionControl.BLOCK, zenoh.Reliability.RELIABLE)
         else:
-            pub = self._z.declare_publisher(
-                key,
-                congestion_control=zenoh.CongestionControl.DROP,
-                reliability=zenoh.Reliability.BEST_EFFORT,
-            )
+            qos = (zenoh.CongestionControl.DROP, zenoh.Reliability.BEST_EFFORT)
+        pub = self._z.declare_publisher(
+            key, congestion_control=qos[0], reliability=qos[1], encoding=encoding_of(key)
+        )
         self._declared.append(pub)
         return Publisher(pub, key)
 
@@ -380,7 +392,7 @@ class Session:
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             try:
-                query.reply(key, handler(payload))
+                query.reply(key, handler(payload), encoding=encoding_of(key))
             except Exception as exc:
                 query.reply_err(f"{type(exc).__name__}: {exc}")
 

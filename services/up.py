@@ -129,7 +129,9 @@ class Child:
             self.restarts,
         )
 
-    def stop(self, timeout: float = 15.0) -> int | None:
+    def stop(self, timeout: float = 30.0) -> int | None:
+        """SIGTERM, then SIGKILL after ``timeout``: a child stops in about a second, but
+        over 15 s was seen on a 2-core machine at load 13 (imports, a batch, Zenoh's close)."""
         if self.proc is None:
             return None
         self.proc.terminate()

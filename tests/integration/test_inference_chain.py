@@ -336,7 +336,9 @@ def test_bench_pipeline_prints_its_measurements(small_model) -> None:
     )
     assert out.returncode == 0, out.stderr
     got = json.loads(out.stdout)
-    assert got["windows_published"] > 100 and got["windows_analysed"] > 0
+    # a smoke test of the command, not a measure: 179 windows here on a quiet machine,
+    # 13 once in CI beside other work (raw lost on the way)
+    assert got["windows_published"] > 0 and got["windows_analysed"] > 0
     assert got["windows_with_latency"] == got["windows_analysed"]
     lat = got["latency_raw_to_modes"]
     assert 0 < lat["p50_ms"] <= lat["p99_ms"] <= lat["max_ms"]

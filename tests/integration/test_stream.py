@@ -219,3 +219,40 @@ def test_alert_client_state_waits_for_an_instrument_still_starting() -> None:
         client.close()
         if fpga is not None:
             assert stop(fpga) == 0
+
+
+def test_every_sample_says_its_schema_and_carries_a_timestamp() -> None:
+    """What a plain Zenoh client sees: the encoding names the schema of the key's message
+    (JSON or a binary frame), and the publisher's timestamp is on the sample."""
+    import zenoh
+
+    from afm_core.messages import json_schemas
+
+    ep = free_endpoint()
+    ours = Session(TransportConfig(listen=[ep]))
+    conf = zenoh.Config()
+    conf.insert_json5("connect/endpoints", json.dumps([ep]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    plain = zenoh.open(conf)
+    got: dict[str, tuple[str, object]] = {}
+    sub = plain.declare_subscriber(
+        "afm/**", lambda s: got.setdefault(str(s.key_expr), (str(s.encoding), s.timestamp))
+    )
+    try:
+        names = [keys.RAW, keys.WINDOWS, keys.ALERTS, "status/featurizer", keys.RUN_START]
+        pubs = {n: ours.publisher(keys.key("sim0", n)) for n in names}
+        assert poll(lambda: all(p.matched for p in pubs.values()), 30, 0.05), "no route"
+        for p in pubs.values():
+            p.put(b"{}")
+        assert poll(lambda: len(got) == len(names), 30, 0.05), got
+    finally:
+        sub.undeclare()
+        plain.close()
+        ours.close()
+    schemas = json_schemas()
+    for name in names:
+        encoding, stamp = got[keys.key("sim0", name)]
+        schema = keys.SCHEMAS["status" if name.startswith("status/") else name]
+        base = "application/octet-stream" if name in keys.BINARY else "application/json"
+        assert encoding == f"{base};{schema}" and schema in schemas, (name, encoding)
+        assert stamp is not None, name

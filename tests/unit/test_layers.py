@@ -41,10 +41,16 @@ def test_boundary_imports_stay_in_their_modules() -> None:
     assert not offenders, "\n".join(offenders)
 
 
+#: what a service other than fpga_sim may take from the simulator: the parameters'
+#: vocabulary (pydantic only; afm up checks --preset against it before starting anything)
+PARAMETERS = "afm_core.sim.params"
+
+
 def test_only_the_simulator_service_imports_the_physics() -> None:
     offenders = [
         p.relative_to(ROOT).as_posix()
         for p in (ROOT / "services").rglob("*.py")
-        if p.name != "fpga_sim.py" and any(n.startswith("afm_core.sim") for n in _imports(p))
+        if p.name != "fpga_sim.py"
+        and any(n.startswith("afm_core.sim") and n != PARAMETERS for n in _imports(p))
     ]
     assert not offenders

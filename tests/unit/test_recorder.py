@@ -79,7 +79,7 @@ def test_counts_add_up_and_raw_is_thinned_by_sequence(tmp_path) -> None:
 
 def test_bad_raw_policy_is_refused() -> None:
     for bad in ("every:0", "some", "every:x"):
-        with pytest.raises(ValidationError, match="--raw"):
+        with pytest.raises(ValidationError, match="raw recording must be all, off or every:N"):
             RecorderSettings(raw=bad)
 
 
