@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -10,9 +11,59 @@ from collections.abc import Callable, Sequence
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-from afm_core.config import ConfigError, layered
+from pydantic import ValidationError
+
+from afm_core.config import UserError, describe, input_file, layered, output_folder
 
 EPILOG = "Run 'afm COMMAND --help' for a command's options."
+#: significant digits of the floats afm prints: float32's, which the model computes in;
+#: enough for every quantity here and none of a float's binary tail (1.0554999999999999)
+DIGITS = 7
+
+
+def tidy(x, digits: int = DIGITS):
+    """``x`` (JSON-ready: dicts, lists, numbers) with every float rounded to ``digits``
+    significant digits; ints, bools and the rest as they are."""
+    if isinstance(x, float):
+        return float(f"{x:.{digits}g}")
+    if isinstance(x, dict):
+        return {k: tidy(v, digits) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [tidy(v, digits) for v in x]
+    return x
+
+
+def print_json(x, indent: int = 2) -> None:
+    print(json.dumps(tidy(x), indent=indent))
+
+
+class UsageError(UserError):
+    """A command line its parser refuses (an unknown flag, a value not among the
+    choices or refused by the flag's type): ``prog`` is the command's."""
+
+    def __init__(self, prog: str, message: str) -> None:
+        super().__init__(f"{message}; see {prog} --help")
+        self.prog = prog
+
+
+def _refuse(parser: argparse.ArgumentParser, message: str):
+    raise UsageError(parser.prog, message)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, with a refused command line said on one line (UsageError) instead of
+    the usage text and then the line; ``--help`` as ever."""
+
+    def error(self, message: str):
+        _refuse(self, message)
+
+
+def check_args(parser: argparse.ArgumentParser, argv: Sequence[str]) -> None:
+    """Parse ``argv`` as a service's own ``parser`` will, before the service is run:
+    what it refuses (afm up's ``--preset`` and ``--record-raw``, checked by its parser
+    before it starts anything) is a UsageError, one line."""
+    parser.error = functools.partial(_refuse, parser)
+    parser.parse_args(argv)
 
 
 def software_version() -> str:
@@ -108,7 +159,7 @@ def _cmd_sim_sweep(args: argparse.Namespace) -> int:
         from afm_core.sim.plot import fig2
 
         summary["plot"] = str(fig2(result, args.plot, args.plot_y))
-    print(json.dumps(summary, indent=2))
+    print_json(summary)
     unresolved = int((result.period == 0).sum())
     if unresolved:
         print(f"warning: {unresolved} steps did not settle to a periodic orbit", file=sys.stderr)
@@ -168,12 +219,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    # the paths first, before torch is imported and hours of simulation begin
+    models = [*args.models, *(args.model or [])]
+    for path in models:
+        input_file(path, "a model (model.ts with its model.json)", ".ts")
+    for path in args.sweep or []:
+        input_file(path, "a sweep (.npz of afm sim sweep)", ".npz")
+    output_folder(args.out)
     from afm_core.model import evaluate as ev
     from afm_core.model.predictor import DEFAULT_MODEL
 
     cfg = ev.EvalConfig(noise_percent=tuple(args.noise), k_periods=args.k, seed=args.seed)
     result = ev.run_eval(
-        args.models or [DEFAULT_MODEL],
+        models or [DEFAULT_MODEL],
         args.out,
         sweep_files=args.sweep or [],
         cfg=cfg,
@@ -182,9 +240,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         log=lambda line: print(line, file=sys.stderr),
         update_manifest=args.update_manifest,
     )
-    print(
-        json.dumps({"card": result["card"], "default_sources": result["default_sources"]}, indent=1)
-    )
+    print_json({"card": result["card"], "default_sources": result["default_sources"]}, indent=1)
     return 0
 
 
@@ -215,7 +271,8 @@ def _cmd_bench_record(args: argparse.Namespace) -> int:
 def _cmd_inspect(args: argparse.Namespace) -> int:
     from replay.mcap_io import summarize
 
-    print(json.dumps(summarize(args.file), indent=2))
+    input_file(args.file, "an MCAP recording", ".mcap")
+    print_json(summarize(args.file))
     return 0
 
 
@@ -224,6 +281,7 @@ def _cmd_mcap_recover(args: argparse.Namespace) -> int:
 
     from replay.mcap_io import recover
 
+    input_file(args.file, "an MCAP recording", ".mcap")
     out = args.out or args.file.removesuffix(".mcap") + ".recovered.mcap"
     print(json.dumps({"out": out, **dataclasses.asdict(recover(args.file, out))}, indent=2))
     return 0
@@ -253,7 +311,7 @@ def _cmd_bench_pipeline(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="afm",
         description="ModeWatch: live recognition of modal interaction in tapping-mode AFM.",
         epilog=EPILOG,
@@ -365,7 +423,15 @@ def build_parser() -> argparse.ArgumentParser:
         "and spread. Writes eval.json, card.md and figures to --out.",
     )
     ev.add_argument("models", nargs="*", metavar="MODEL", help="model.ts (default: shipped)")
-    ev.add_argument("--out", type=Path, default=Path("eval"), help="output folder")
+    ev.add_argument(
+        "--model",
+        action="append",
+        metavar="MODEL",
+        help="a model.ts, as MODEL, spelt as the other commands spell it; repeatable",
+    )
+    ev.add_argument(
+        "-o", "--out", type=Path, default=Path("eval"), help="output folder (default: eval)"
+    )
     ev.add_argument("--sweep", type=Path, action="append", help="a sweep .npz, repeatable")
     ev.add_argument(
         "--noise",
@@ -579,18 +645,40 @@ def _add_services(sub) -> None:
         sub.add_parser(name, help=help, add_help=False)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in SERVICES:
-        import importlib
+def _one_line(exc: Exception) -> str:
+    if isinstance(exc, ValidationError):
+        return describe(exc)
+    return "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
 
-        return importlib.import_module(SERVICES[argv[0]][0]).cli(argv[1:])
-    parser = build_parser()
-    args = parser.parse_args(argv)
+
+def _command(args: argparse.Namespace) -> str:
+    """``sim sweep`` of ``afm sim sweep ...``."""
+    return " ".join(filter(None, (args.command, getattr(args, f"{args.command}_command", None))))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command. A mistake in what it was given (UserError; a ValueError of a
+    built-in command's library) is one line, ``afm COMMAND: error: ...``, exit 2."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = argv[0] if argv and argv[0] in SERVICES else ""
     try:
-        return int(args.func(args) or 0)
-    except (ConfigError, ValueError) as exc:
-        print(f"afm: error: {exc}", file=sys.stderr)
+        if command:
+            import importlib
+
+            module = importlib.import_module(SERVICES[command][0])
+            check_args(module.build_parser(), argv[1:])
+            return module.cli(argv[1:])
+        args = build_parser().parse_args(argv)
+        command = _command(args)
+        try:
+            return int(args.func(args) or 0)
+        except UserError:
+            raise
+        except ValueError as exc:  # what the library refuses a caller (a step <= 0, ...)
+            raise UserError(_one_line(exc)) from None
+    except UserError as exc:
+        prog = exc.prog if isinstance(exc, UsageError) else f"afm {command}".strip()
+        print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("afm: interrupted", file=sys.stderr)

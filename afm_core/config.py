@@ -4,11 +4,18 @@ One function, :func:`layered`, builds any pydantic model that way, so every comm
 reads its parameters alike. A tuple field takes either the whole value
 (``--set K=1,39.7,294``) or one element by its 1-based index (``--set K2=39.7``), the
 way the paper writes K_2.
+
+What a user gets wrong (a file that is not there, a value no command takes) is a
+:class:`UserError`: its message says, on one line, what is wrong and what to do, and
+``afm`` prints it and exits 2 (afm_core/cli.py). :func:`input_file`,
+:func:`output_folder` and :func:`output_file` check the paths a command is given before
+it does any work.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import tomllib
 from collections.abc import Iterable, Mapping
@@ -22,8 +29,68 @@ M = TypeVar("M", bound=BaseModel)
 _INDEXED = re.compile(r"^(?P<name>[A-Za-z_][A-Za-z_]*?)_?(?P<index>[1-9])$")
 
 
-class ConfigError(ValueError):
+class UserError(ValueError):
+    """A mistake in what a user gave a command (a flag's value, a file): the message, one
+    line, says what is wrong and what to do. ``afm`` prints it and exits 2."""
+
+
+class ConfigError(UserError):
     """A configuration file or override that cannot be applied; the message says why."""
+
+
+def input_file(path: str | os.PathLike[str], what: str, suffix: str = "") -> Path:
+    """``path`` as a Path if it names a file this process can read, else UserError.
+
+    ``what`` names the file with its article ("an MCAP recording"); a folder given
+    instead is answered with the ``suffix`` files it holds, the likely meaning."""
+    p = Path(path)
+    if p.is_dir():
+        found = sorted(p.glob(f"*{suffix}")) if suffix else []
+        if len(found) == 1:
+            raise UserError(f"{path} is a folder, not {what}; name the file in it: {found[0]}")
+        if found:
+            raise UserError(
+                f"{path} is a folder, not {what}; name one of its {len(found)} {suffix} "
+                f"files, e.g. {found[0]}"
+            )
+        raise UserError(f"{path} is a folder, not {what}")
+    if not p.exists():
+        raise UserError(f"{path}: no such file; give the path of {what}")
+    if not os.access(p, os.R_OK):
+        raise UserError(f"{path}: not readable by this user (permission denied)")
+    return p
+
+
+def output_folder(path: str | os.PathLike[str]) -> Path:
+    """``path`` as a Path if a command may write its files there (a folder, made later
+    if missing), else UserError: checked before the work, so a mistake leaves nothing."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise UserError(f"{path} is a file; give a folder for the output (made if missing)")
+    return p
+
+
+def output_file(path: str | os.PathLike[str], flag: str) -> Path:
+    """``path`` as a Path if a command may write its file there, else UserError:
+    checked before the work, not found out after it."""
+    p = Path(path)
+    if p.is_dir():
+        raise UserError(f"{flag} {path} is a folder; give a file name, e.g. {p / 'out.json'}")
+    if not p.parent.is_dir():
+        raise UserError(f"{flag} {path}: there is no folder {p.parent} to write it in")
+    return p
+
+
+def describe(exc: ValidationError) -> str:
+    """A pydantic error on one line: ``field: why (got value)`` for each."""
+    parts = []
+    for e in exc.errors():
+        where = ".".join(str(x) for x in e["loc"])
+        msg = e["msg"].removeprefix("Value error, ")
+        got = repr(e["input"])
+        got = got if len(got) <= 60 else got[:57] + "..."
+        parts.append(f"{where}: {msg} (got {got})" if where else msg)
+    return "; ".join(parts)
 
 
 def read_toml(path: str | Path, table: str | None = None) -> dict[str, Any]:
@@ -99,4 +166,4 @@ def layered(
     try:
         return model.model_validate(values)
     except ValidationError as exc:
-        raise ConfigError(str(exc)) from None
+        raise ConfigError(describe(exc)) from None

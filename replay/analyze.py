@@ -49,9 +49,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from afm_core import keys
 from afm_core import messages as m
+from afm_core.cli import tidy
+from afm_core.config import UserError, describe, input_file, output_file
 from afm_core.features.node import FeaturizerConfig, FeaturizerNode
 from afm_core.model import flags as fl
 from replay import mcap_io
@@ -135,6 +138,26 @@ def first_windows(path: str | Path) -> m.PeriodWindows | None:
     for rec in mcap_io.read_messages(path, [f"{keys.PREFIX}/*/{keys.WINDOWS}"]):
         return m.decode(rec.data, expect=m.PeriodWindows).msg
     return None
+
+
+def raw_every_of(path: str | Path) -> int:
+    """N of the recorder's ``--raw every:N`` (1: it kept every raw chunk, or does not
+    say), from the ``modewatch`` metadata record a recorder's file opens with (before
+    its first message: only the file's start is read)."""
+    s = mcap_io.Scan()
+    with contextlib.closing(mcap_io.scan(path, s)) as messages:
+        next(messages, None)
+    return mcap_io.raw_every(s.metadata)
+
+
+def thinned_note(every: int) -> str:
+    """Why the live flags of a recording of thinned raw are not compared, one line."""
+    return (
+        f"not compared: the recorder kept one raw chunk in {every} (raw every:{every}), "
+        f"so the offline windows, flags and alerts come from 1/{every} of the signal, with "
+        "gaps, not what the live service saw; record with --record-raw all (afm up) or "
+        "--raw all (afm record) to compare"
+    )
 
 
 def _crc(a: np.ndarray) -> int:
@@ -329,7 +352,9 @@ def run(
     if batches not in BATCHES:
         raise ValueError(f"batches must be one of {BATCHES}, not {batches!r}")
     live = modes_of(path)
-    use_live = batches == "live" or (batches == "auto" and len(live) > 0)
+    every = raw_every_of(path)
+    # the live batches are for comparing with live flags, which thinned raw cannot be
+    use_live = batches == "live" or (batches == "auto" and len(live) > 0 and every == 1)
     if featurizer_config is None:
         featurizer_config = featurizer_config_of(path)
     t_load = time.perf_counter()
@@ -349,7 +374,7 @@ def run(
     finally:
         a.finish()
     wall = time.perf_counter() - t0
-    out = report(a, live, wall, t0 - t_load, featurizer_config, str(path))
+    out = report(a, live, wall, t0 - t_load, featurizer_config, str(path), every)
     out["batches"] = "live" if use_live else ("full" if batches == "full" else "time")
     return out
 
@@ -465,8 +490,16 @@ def _nan_to_none(x):
 
 
 def report(
-    a: Analysis, live: Flags, wall: float, load_s: float, fc: FeaturizerConfig, path: str
+    a: Analysis,
+    live: Flags,
+    wall: float,
+    load_s: float,
+    fc: FeaturizerConfig,
+    path: str,
+    raw_every: int = 1,
 ) -> dict:
+    """The JSON report. With ``raw_every`` > 1 (a recording of one raw chunk in N) the
+    offline results are not compared with the recorded live ones: ``live`` says why."""
     samples = a.featurizer.counters["samples_in"]
     signal_s = samples / a.sample_rate_hz if a.sample_rate_hz else 0.0
     nrmse = np.asarray(a.flags.forecast_nrmse, float)
@@ -475,6 +508,7 @@ def report(
     node = a.inference
     out: dict[str, Any] = {
         "file": path,
+        "raw_every": raw_every,
         "model": node.describe(),
         "windows_analysed": len(a.flags),
         "flags": _flag_summary(a.flags),
@@ -492,7 +526,11 @@ def report(
             "chunks": a.counts[keys.RAW],
             "windows": len(a.window_crc),
             "windows_recorded": len(recorded),
-            "windows_equal_recorded": sum(a.window_crc.get(k) == v for k, v in recorded.items()),
+            "windows_equal_recorded": (
+                sum(a.window_crc.get(k) == v for k, v in recorded.items())
+                if raw_every == 1
+                else None
+            ),
             "counters": dict(a.featurizer.counters),
         },
         "inference": {"counters": dict(node.counters)},
@@ -505,13 +543,21 @@ def report(
         "truth": truth_scores(a),
         "live": None,
     }
-    if len(live):
-        cmp = compare_live(a.flags, live, a.alerts, a.live_alerts)
+    if len(live) and raw_every > 1:
+        out["live"] = {
+            "compared": False,
+            "why": thinned_note(raw_every),
+            "model": live.model,
+            "windows": len(live),
+            "alerts": len(a.live_alerts),
+        }
+    elif len(live):
+        cmp = {"compared": True, **compare_live(a.flags, live, a.alerts, a.live_alerts)}
         counters = (a.live_status or {}).get("counters", {})
         cmp["dropped"] = int(counters.get("dropped", 0))
         cmp["windows_recorded"] = a.live_windows
         out["live"] = cmp
-    return _nan_to_none(out)
+    return tidy(_nan_to_none(out))
 
 
 def summary_lines(r: dict) -> list[str]:
@@ -543,7 +589,9 @@ def summary_lines(r: dict) -> list[str]:
             lines.append(f"truth mode {mode}: " + "; ".join(parts))
     if r["forecast"]["nrmse_median"] is not None:
         lines.append(f"forecast NRMSE median {r['forecast']['nrmse_median']:.4f}")
-    if r["live"]:
+    if r["live"] and not r["live"]["compared"]:
+        lines.append(f"live: {r['live']['why']}")
+    elif r["live"]:
         lv = r["live"]
         lines.append(
             f"live: {lv['flags_equal']}/{lv['windows_compared']} windows with equal flags "
@@ -591,6 +639,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cli(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # the paths first: before torch loads (seconds) and the file is read (minutes)
+    mcap_io.check_finished(args.file)
+    if not mcap_io.topics_of(args.file, [f"{keys.PREFIX}/*/{keys.RAW}"]):
+        raise UserError(
+            f"{args.file}: no raw chunks to analyse (recorded with raw off?); afm report "
+            "draws what it holds"
+        )
+    if args.model:
+        input_file(args.model, "a model (model.ts with its model.json)", ".ts")
+    if args.json:
+        output_file(args.json, "--json")
     from afm_core.inference import InferenceConfig
 
     over = {
@@ -607,13 +666,18 @@ def cli(argv: list[str] | None = None) -> int:
     }
     try:
         config = InferenceConfig(**over)
+    except ValidationError as exc:
+        raise UserError(describe(exc)) from None
+    try:
         fc = featurizer_config_of(args.file, args.thin)
         import torch
 
         torch.set_num_threads(args.threads)
         result = run(args.file, config, fc, args.batches)
+    except UserError:
+        raise
     except (mcap_io.McapError, OSError, ValueError) as exc:
-        print(f"analyze: error: {exc}", file=sys.stderr)
+        print(f"afm analyze: error: {exc}", file=sys.stderr)
         return 1
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
@@ -622,4 +686,6 @@ def cli(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(cli())
+    from afm_core.cli import main
+
+    sys.exit(main(["analyze", *sys.argv[1:]]))

@@ -73,6 +73,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from afm_core import keys
 from afm_core import messages as m
+from afm_core.config import UserError, input_file
 from afm_core.streams import RESYNC_AFTER
 
 Compression = Literal["none", "lz4", "zstd"]
@@ -740,6 +741,21 @@ def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator
             raise
         except Exception as exc:  # a corrupt chunk: struct, zstd, lz4, KeyError, ...
             raise McapError(f"{path}: corrupt ({type(exc).__name__}: {exc})") from exc
+
+
+def check_finished(path: str | Path) -> Path:
+    """``path`` if it names a finished MCAP file (its summary reads), else UserError
+    saying what is wrong: what a command that reads a whole recording checks first."""
+    p = input_file(path, "an MCAP recording", ".mcap")
+    with open(p, "rb") as f:
+        if f.read(len(MAGIC)) != MAGIC:
+            raise UserError(f"{path}: not an MCAP file (it does not begin as one)")
+        f.seek(0)
+        try:
+            _summary(f, p)
+        except McapError as exc:
+            raise UserError(str(exc)) from None
+    return p
 
 
 def topics_of(path: str | Path, patterns: list[str] | None = None) -> list[str]:

@@ -182,12 +182,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check(args: argparse.Namespace) -> None:
+    """What the replay is given, before a session opens: a mistake exits 2."""
+    mcap_io.check_finished(args.file)
+    if args.as_instrument:
+        keys.check_instrument(args.as_instrument)
+
+
 def cli(argv: list[str] | None = None) -> int:
     return service_cli(
-        "replay",
+        "afm replay",
         build_parser(),
         argv,
-        lambda a: a.as_instrument and keys.check_instrument(a.as_instrument),
+        _check,
         lambda a, _, transport: main(
             a.file, transport, a.rate, a.loop, a.topics, a.as_instrument, a.wait_s, a.drain_s
         ),
@@ -215,7 +222,7 @@ def main(
                 log.info("draining before closing (up to %.1f s)", drain_s)
                 drain = session.drain(drain_s, since=links)
     except (mcap_io.McapError, OSError) as exc:
-        print(f"replay: error: {exc}", file=sys.stderr)
+        print(f"afm replay: error: {exc}", file=sys.stderr)
         return 1
     summary = {
         "unmatched_keys_at_start": counts["unmatched_keys_at_start"],

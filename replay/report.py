@@ -37,6 +37,7 @@ import numpy as np
 
 from afm_core import keys
 from afm_core import messages as m
+from afm_core.config import UserError, output_folder
 from replay import mcap_io
 
 #: at most this many periods are drawn in the frequency response (every k-th beyond)
@@ -404,11 +405,14 @@ def plot_timeline(run: Run, wf: WindowFlags | None, path: Path) -> dict:
 def make_report(path: str | Path, out_dir: str | Path, analyze: bool = False) -> dict[str, Any]:
     """Write the figures of the recording's longest run and ``index.html`` to
     ``out_dir``; returns what was drawn (figures by name, and why any was left out)."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(out_dir)
     runs = read(path)
     if not runs:
-        raise ValueError(f"{path}: no periods, windows, modes, alerts or truth messages")
+        raise UserError(
+            f"{path}: nothing to draw (no periods, windows, modes, alerts or truth messages); "
+            "a recording of afm up --record holds them"
+        )
+    out.mkdir(parents=True, exist_ok=True)  # once the recording is known to be one
     run_id, run = max(
         runs.items(), key=lambda kv: sum(a.size for a in kv[1].periods.get("period_index", []))
     )
@@ -501,14 +505,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cli(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    mcap_io.check_finished(args.file)  # before anything is read or made
     try:
         result = make_report(args.file, args.out, args.analyze)
+    except UserError:
+        raise
     except (mcap_io.McapError, OSError, ValueError) as exc:
-        print(f"report: error: {exc}", file=sys.stderr)
+        print(f"afm report: error: {exc}", file=sys.stderr)
         return 1
     print(json.dumps({"html": result["html"], "figures": sorted(result["figures"])}))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(cli())
+    from afm_core.cli import main
+
+    sys.exit(main(["report", *sys.argv[1:]]))

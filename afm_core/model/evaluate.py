@@ -32,12 +32,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from afm_core.config import UserError, input_file, output_folder
 from afm_core.model import flags as fl
 from afm_core.model.data import channels, featurizer_noise
 from afm_core.model.predictor import Predictor
@@ -650,6 +652,20 @@ def cache_dir() -> Path:
     return Path(os.environ.get("AFM_CACHE", Path.home() / ".cache" / "modewatch")) / "sweeps"
 
 
+def load_sweep(path: str | Path) -> SweepResult:
+    """A sweep file of ``afm sim sweep``; UserError if ``path`` is not one."""
+    input_file(path, "a sweep (.npz of afm sim sweep)", ".npz")
+    try:
+        if not zipfile.is_zipfile(path):
+            raise ValueError("not an .npz archive")
+        return SweepResult.load(path)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        why = str(exc).split(". ")[0].strip() or type(exc).__name__
+        raise UserError(
+            f"{path}: not a sweep of afm sim sweep ({why}); make one with afm sim sweep --out"
+        ) from None
+
+
 def sweeps_for(conditions, points: int, transient: int, cache: Path | None, progress):
     return {c.name: simulate(c, points, transient, cache, progress) for c in conditions}
 
@@ -706,14 +722,17 @@ def run_eval(
     from afm_core.model import export
 
     cfg = cfg or EvalConfig()
-    out.mkdir(parents=True, exist_ok=True)
+    # every input read before the first simulation and the output folder
+    sweeps = {Path(f).stem: load_sweep(f) for f in sweep_files}
     preds = [Predictor.load(m) for m in models]
     points = preds[0].points
     if any(p.points != points for p in preds):
-        raise ValueError("models to be aggregated must read the same points per period")
+        raise UserError("models to be aggregated must read the same points per period")
+    out = output_folder(out)
+    out.mkdir(parents=True, exist_ok=True)
     conds = sweeps_for(EVAL_CONDITIONS, points, cfg.transient, cache, progress)
-    for f in sweep_files:
-        conds[Path(f).stem] = resample_sweep(SweepResult.load(f), points)
+    for name, r in sweeps.items():
+        conds[name] = resample_sweep(r, points)
     cals = {name: sweeps_for(cs, points, 0, cache, progress) for name, cs in CALIBRATIONS.items()}
     per_model, fitted = [], []
     for path, pred in zip(models, preds, strict=True):

@@ -9,6 +9,7 @@ needs the Python model class: the artifact is loaded by :mod:`afm_core.model.exp
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from afm_core.config import UserError, input_file
 from afm_core.model import export
 from afm_core.model.data import Normalisation, target_io
 from afm_core.model.shipped import DEFAULT_MODEL
@@ -55,9 +57,29 @@ class Predictor:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str] | None = None) -> Predictor:
-        module, manifest = export.load(path or DEFAULT_MODEL)
+        """The model at ``path`` (default: the shipped one). UserError (a ValueError) if
+        it is none: missing, not a TorchScript archive, or without its manifest."""
+        path = input_file(path or DEFAULT_MODEL, "a model (model.ts with its model.json)", ".ts")
+        try:
+            module, manifest = export.load(path)
+        except RuntimeError as exc:  # torch's text is a paragraph: its first sentence
+            why = str(exc).split(". ")[0].strip()
+            raise UserError(
+                f"{path}: not a TorchScript model ({why}); give a model.ts of afm train"
+            ) from None
+        except FileNotFoundError:
+            raise UserError(
+                f"{path} has no manifest beside it ({export.manifest_path(path)}); a model "
+                "is the model.ts and model.json that afm train writes"
+            ) from None
+        except json.JSONDecodeError as exc:
+            raise UserError(f"{export.manifest_path(path)}: not a model manifest ({exc})") from None
         module.eval()
-        return cls(module, manifest)
+        try:
+            return cls(module, manifest)
+        except KeyError as exc:
+            meta = export.manifest_path(path)
+            raise UserError(f"{meta}: not a model manifest (no {exc})") from None
 
     def check_stream(self, points_per_period: int, channels: list[str]) -> None:
         """Raise ModelMismatch unless a stream's windows are what the model reads."""

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
+import time
 
 import numpy as np
+import pytest
 
 
 def afm(*args: str, cwd=None) -> subprocess.CompletedProcess:
@@ -108,3 +111,85 @@ def test_bench_model_prints_json_with_its_matmul_baseline() -> None:
     assert result["matmul_gflops"] > 0
     impls = {r["impl"] for r in result["results"]}
     assert len(impls) == 3 and all(r["windows_per_s"] > 0 for r in result["results"])
+
+
+RANDOM = bytes(range(256)) * 16  # 4 KiB that are no file format's
+
+
+def _tree(root) -> set[str]:
+    return {str(p.relative_to(root)) for p in root.rglob("*")}
+
+
+@pytest.mark.parametrize(
+    ("argv", "fragment"),
+    [
+        (["inspect", "missing.mcap"], "missing.mcap: no such file"),
+        (["inspect", "folder"], "folder is a folder, not an MCAP recording"),
+        (["eval", "--model", "garbage.ts", "-o", "out"], "garbage.ts: not a TorchScript model"),
+        (["eval", "garbage.ts", "-o", "out"], "garbage.ts: not a TorchScript model"),
+        (["eval", "--model", "missing.ts", "-o", "out"], "missing.ts: no such file"),
+        (["eval", "--sweep", "garbage.npz", "-o", "out"], "garbage.npz: not a sweep"),
+        (["up", "--preset", "bogus", "--duration", "1"], "--preset"),
+        (["up", "--record-raw", "sometimes", "--duration", "1"], "every:N"),
+        (["up", "--record", "rec", "--record-raw", "sometimes", "--duration", "1"], "every:N"),
+        (["analyze", "missing.mcap"], "missing.mcap: no such file"),
+        (["analyze", "folder"], "folder is a folder"),
+        (["analyze", "garbage.mcap"], "garbage.mcap: not an MCAP file"),
+        (["report", "missing.mcap", "-o", "out"], "missing.mcap: no such file"),
+        (["report", "folder", "-o", "out"], "folder is a folder"),
+        (["report", "garbage.mcap", "-o", "out"], "garbage.mcap: not an MCAP file"),
+        (["replay", "missing.mcap"], "missing.mcap: no such file"),
+        (["mcap", "recover", "missing.mcap"], "missing.mcap: no such file"),
+        (["sim", "sweep", "--set", "Q=abc", "--out", "s.npz", "-q"], "Q: Input should be"),
+        (["sim", "sweep", "--direction", "sideways"], "invalid choice: 'sideways'"),
+        (["up", "--bogus", "--duration", "1"], "unrecognized arguments: --bogus"),
+    ],
+    ids=lambda x: " ".join(x) if isinstance(x, list) else None,
+)
+def test_everyday_mistakes_are_one_line_exit_2_nothing_created(tmp_path, argv, fragment) -> None:
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "folder" / "run.mcap").write_bytes(RANDOM)
+    for name in ("garbage.ts", "garbage.npz", "garbage.mcap"):
+        (tmp_path / name).write_bytes(RANDOM)
+    before = _tree(tmp_path)
+    t = time.monotonic()
+    out = subprocess.run(
+        [sys.executable, "-m", "afm_core.cli", *argv],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+    )
+    seconds = time.monotonic() - t
+    lines = out.stderr.splitlines()
+    assert out.returncode == 2, out.stderr
+    assert len(lines) == 1 and lines[0].startswith(f"afm {argv[0]}"), out.stderr
+    assert ": error: " in lines[0] and fragment in lines[0], lines[0]
+    assert _tree(tmp_path) == before  # no output folder or file made before the failure
+    assert seconds < 30  # it fails before the work (about 1 s; torch's import: 3 s)
+
+
+def test_sim_sweep_prints_rounded_floats(tmp_path) -> None:
+    """No float's binary tail (1.0554999999999999): 7 significant digits at most."""
+    out = afm(
+        "sim",
+        "sweep",
+        "--start",
+        "1.05",
+        "--stop",
+        "1.056",
+        "--step",
+        "0.0005",
+        "--direction",
+        "forward",
+        "--points",
+        "100",
+        "--out",
+        str(tmp_path / "s.npz"),
+        "-q",
+    )
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["steps"] == 13
+    for number in re.findall(r"\d+\.\d+(?:e-?\d+)?", out.stdout):
+        digits = number.split("e")[0].replace(".", "").lstrip("0")
+        assert len(digits) <= 7, number
