@@ -1,25 +1,30 @@
 """report: the figures of a recorded run as PNG files and one HTML page.
 
-    python -m replay.report FILE -o DIR --help     (or: afm report --help)
+    python -m replay.report FILE [-o DIR] --help     (or: afm report --help)
 
 From what a recording holds (nothing is re-computed unless ``--analyze``):
 
 - ``frequency_response.png``: amplitude and minimum deflection of every period (the
-  featurizer's ``periods`` scalars) against drive frequency, the forward and backward
-  sweeps in their own marker and line, each period coloured by the flags of the
-  analysed window before it (``modes``: the alert sources' flags of modes 2 and 3);
+  featurizer's ``periods`` scalars) against drive frequency as a light line (forward
+  solid, backward dashed, broken at gaps), and a marker at each analysed window's own
+  period coloured by its flags (``modes``: the alert sources' flags of modes 2 and 3);
+  a period without an analysed window carries no flag;
 - ``orbits.png``: a few windows as orbits, u against u-dot (one per flag state where
   there is one), with the model's forecast of the next period beside the window that
   followed it when ``pred`` (Forecast) messages were recorded;
 - ``hidden_units.png``: the selected units' mean |c_t| of every analysed window (the
-  ``activation`` of the ``modes`` messages: the paper's Fig. 6 quantity) against window;
-- ``timeline.png``: drive frequency over signal time, the alert source probabilities,
-  the alerts (onset solid, clear dashed) and, when recorded, the truth's mode activity;
-- ``index.html``: the figures (linked by relative name) and a summary table.
+  ``activation`` of the ``modes`` messages: the paper's Fig. 6 quantity) against signal
+  time, s since run start (grey where no window was analysed);
+- ``timeline.png``: over signal time, the drive frequency, the truth's mode activity (a
+  lane per mode), the alert source probabilities, and the alerts (onset solid, clear
+  dashed);
+- ``index.html``: the figures (linked by relative name), each with a caption in words,
+  and a summary table.
 
-A figure whose data the recording lacks is left out and the page says why. With
-``--analyze`` a recording without ``modes`` is analysed offline first (replay.analyze)
-and its flags, activations and alerts are drawn instead.
+The output folder is ``-o DIR``, or beside the recording, named after it
+(``runs/a.mcap`` -> ``runs/a-report/``). A figure whose data the recording lacks is left
+out and the page says why. With ``--analyze`` a recording without ``modes`` is analysed
+offline first (replay.analyze) and its flags, activations and alerts are drawn instead.
 """
 
 from __future__ import annotations
@@ -165,16 +170,30 @@ def window_flags(modes: list[m.Modes]) -> WindowFlags | None:
     )
 
 
-def state_of_periods(period_index: np.ndarray, wf: WindowFlags | None) -> np.ndarray:
-    """Flag state (0, 2, 3, 5 = both) of each period: that of the last analysed window at
-    or before it (-1 before the first)."""
+def state_of_windows(period_index: np.ndarray, wf: WindowFlags | None) -> np.ndarray:
+    """Flag state (0, 2, 3, 5 = both) of the analysed window of each period, -1 where no
+    window of that period was analysed: a flag belongs to its window only, never to the
+    periods after it (windows are thinned, and dropped under load)."""
+    period_index = np.asarray(period_index)
     if wf is None or wf.period_index.size == 0:
         return np.full(period_index.shape, -1)
-    order = np.argsort(wf.period_index)
+    order = np.argsort(wf.period_index, kind="stable")
     pi = wf.period_index[order]
     state = (wf.flag[2][order] * 2 + wf.flag[3][order] * 3).astype(int)
-    k = np.searchsorted(pi, period_index, side="right") - 1
-    return np.where(k >= 0, state[np.maximum(k, 0)], -1)
+    k = np.clip(np.searchsorted(pi, period_index), 0, pi.size - 1)
+    return np.where(pi[k] == period_index, state[k], -1)
+
+
+def analysed_rows(period_index: np.ndarray, wf: WindowFlags | None) -> tuple[np.ndarray, ...]:
+    """(rows, state, drive frequency in Hz) of each analysed window whose period is among
+    ``period_index`` (sorted): ``rows`` index ``period_index``; a window whose period was
+    not recorded is left out (there is no amplitude to draw it at)."""
+    if wf is None or wf.period_index.size == 0 or period_index.size == 0:
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0)
+    k = np.clip(np.searchsorted(period_index, wf.period_index), 0, period_index.size - 1)
+    ok = period_index[k] == wf.period_index
+    state = (wf.flag[2] * 2 + wf.flag[3] * 3).astype(int)
+    return k[ok], state[ok], wf.drive_frequency_hz[ok]
 
 
 def directions(freq: np.ndarray) -> np.ndarray:
@@ -189,6 +208,63 @@ def directions(freq: np.ndarray) -> np.ndarray:
     return step[idx].astype(int)
 
 
+def broken(x: np.ndarray, y: np.ndarray, breaks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``x``, ``y`` with NaN before each point where ``breaks`` is True, so that a line is
+    not drawn across a stretch with no data (a gap, a turn of the sweep)."""
+    idx = np.flatnonzero(breaks)
+    return np.insert(np.asarray(x, float), idx, np.nan), np.insert(
+        np.asarray(y, float), idx, np.nan
+    )
+
+
+def gaps(x: np.ndarray, factor: float = 3.0) -> np.ndarray:
+    """True where ``x`` (increasing) jumps by more than ``factor`` times its usual step."""
+    d = np.diff(x, prepend=x[:1]) if x.size else np.zeros(0)
+    usual = np.median(d[1:]) if x.size > 1 else 0.0
+    return d > factor * usual
+
+
+def signal_clock(run: Run):
+    """Seconds since run start of period indices (their recorded periods' start sample
+    over the sample rate, interpolated between recorded periods); None without periods."""
+    p = periods_of(run)
+    if not p:
+        return None
+    order = np.argsort(p["period_index"], kind="stable")
+    pi = p["period_index"][order]
+    t = p["start_sample"][order] / (run.sample_rate_hz or 250e6)
+    return lambda period: np.interp(period, pi, t)
+
+
+def wide_gaps(x: np.ndarray, pixels: int = 800) -> tuple[np.ndarray, float]:
+    """(True before each point of ``x`` (increasing) that follows a gap of more than
+    three usual steps and more than two of ``pixels`` across the axis, the half-width
+    of a column beside such a gap: a usual half-step, at least half a pixel)."""
+    d = np.diff(x, prepend=x[:1])
+    usual = float(np.median(d[1:])) if x.size > 1 else 0.0
+    pixel = float(x[-1] - x[0]) / pixels if x.size else 0.0
+    return d > max(3 * usual, 2 * pixel), (max(usual, pixel) / 2) or 0.5
+
+
+def cells(x: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column edges (n + 1 + gaps) and values (n + gaps, units) for a map of ``a``
+    (n windows, units) over ``x`` (increasing): a column reaches halfway to its
+    neighbours, and each of ``wide_gaps`` is a NaN column, left undrawn, so that a burst
+    of windows stays visible and no unanalysed stretch is painted."""
+    brk, half = wide_gaps(x)
+    edges, cols = [x[0] - half], [a[0]]
+    blank = np.full(a.shape[1], np.nan)
+    for i in range(1, x.size):
+        if brk[i]:
+            edges += [x[i - 1] + half, x[i] - half]
+            cols += [blank, a[i]]
+        else:
+            edges.append((x[i - 1] + x[i]) / 2)
+            cols.append(a[i])
+    edges.append(x[-1] + half)
+    return np.array(edges), np.array(cols)
+
+
 def _plt():
     import matplotlib
 
@@ -198,57 +274,98 @@ def _plt():
     return plt
 
 
-# --- figures ---------------------------------------------------------------------------
+def _save(fig, path: Path) -> None:
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
 
 
-def plot_frequency_response(run: Run, wf: WindowFlags | None, path: Path) -> dict:
+#: where there is no signal time, the x axis of the timeline and the hidden units
+NO_TIME = "period index (no periods messages, so no signal time)"
+TIME = "signal time (s since run start)"
+
+
+# --- figures: each figure_* returns (figure, what it drew); plot_* saves it ------------
+
+
+def figure_frequency_response(run: Run, wf: WindowFlags | None):
+    """Every period as a light line (forward solid, backward dashed), and a marker at each
+    analysed window's own period coloured by its flags: nothing between windows."""
     plt = _plt()
     p = periods_of(run)
-    freq = p["drive_frequency_hz"]
-    state = state_of_periods(p["period_index"], wf)
+    order = np.argsort(p["period_index"], kind="stable")
+    pi, freq = p["period_index"][order], p["drive_frequency_hz"][order]
+    start = p["start_sample"][order]
     direction = directions(freq)
     step = max(1, freq.size // MAX_POINTS)
     sel = np.arange(0, freq.size, step)
-    fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True, constrained_layout=True)
+    rows, wstate, wfreq = analysed_rows(pi, wf)
+    wstep = max(1, rows.size // MAX_POINTS)
+    rows, wstate, wfreq = rows[::wstep], wstate[::wstep], wfreq[::wstep]
+    fig, axes = plt.subplots(2, 1, figsize=(11, 7), sharex=True, layout="constrained")
     for ax, name, label in (
         (axes[0], "amplitude_nm", "amplitude (nm)"),
         (axes[1], "min_deflection_nm", "minimum deflection (nm)"),
     ):
-        y = p[name]
+        y = p[name][order]
+        first = ax is axes[0]
         for d, marker, dname, ls in ((1, ">", "forward", "-"), (-1, "<", "backward", "--")):
             ds = sel[direction[sel] == d]
-            if not ds.size:
-                continue
-            ax.plot(freq[ds] / 1e3, y[ds], ls=ls, lw=0.5, color="0.8", zorder=1)
-            for s, (slabel, colour) in ((-1, ("not analysed", "0.85")), *STATES.items()):
-                pick = ds[state[ds] == s]
-                if pick.size:
+            if ds.size:  # broken where the sweep turns (rows skipped) or periods are missing
+                brk = (
+                    (np.diff(ds, prepend=ds[0]) > step)
+                    | (np.diff(pi[ds], prepend=pi[ds[0]]) > 2 * step)
+                    | gaps(start[ds])  # samples the featurizer skipped (overruns)
+                )
+                ax.plot(
+                    *broken(freq[ds] / 1e3, y[ds], brk),
+                    ls=ls,
+                    lw=0.7,
+                    color="0.8",
+                    zorder=1,
+                    label=f"{dname} sweep: every period" if first else None,
+                )
+            mine = direction[rows] == d
+            for s, (slabel, colour) in STATES.items():
+                pick = mine & (wstate == s)
+                if pick.any():
                     ax.scatter(
-                        freq[pick] / 1e3,
-                        y[pick],
-                        s=8,
+                        wfreq[pick] / 1e3,
+                        y[rows[pick]],
+                        s=16 if s else 10,
                         marker=marker,
                         color=colour,
-                        label=f"{dname}: {slabel}",
-                        zorder=2,
+                        linewidths=0,
+                        label=f"{dname} window: {slabel}" if first else None,
+                        zorder=3 if s else 2,
                     )
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[1].set_xlabel("drive frequency (kHz)")
-    axes[0].legend(fontsize=7, ncol=2, loc="best", markerscale=1.5)
-    src = f" (flags: mode 2 {wf.source[2]}, mode 3 {wf.source[3]})" if wf else " (no flags)"
-    axes[0].set_title("frequency response" + src)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return {
+    fig.legend(loc="outside right upper", fontsize=8, markerscale=1.5)
+    axes[0].set_title(
+        f"frequency response: {freq.size:,} periods (line), {rows.size:,} analysed windows "
+        "(markers, by flags)"
+        if wf
+        else f"frequency response: {freq.size:,} periods (no flags: no modes messages)",
+        fontsize=10,
+    )
+    by_state = {label: int((wstate == s).sum()) for s, (label, _) in STATES.items()}
+    return fig, {
         "periods": int(freq.size),
         "drawn": int(sel.size),
         "forward": int((direction == 1).sum()),
         "backward": int((direction == -1).sum()),
-        "by_state": {
-            STATES.get(s, ("not analysed",))[0]: int((state == s).sum()) for s in (-1, *STATES)
-        },
+        "windows_analysed": int(wf.period_index.size) if wf else 0,
+        "windows_drawn": int(rows.size),
+        "by_state": by_state,
+        "sources": dict(wf.source) if wf else {},
     }
+
+
+def plot_frequency_response(run: Run, wf: WindowFlags | None, path: Path) -> dict:
+    fig, info = figure_frequency_response(run, wf)
+    _save(fig, path)
+    return info
 
 
 def pick_orbits(run: Run, wf: WindowFlags | None, n: int = 4) -> list[int]:
@@ -259,7 +376,7 @@ def pick_orbits(run: Run, wf: WindowFlags | None, n: int = 4) -> list[int]:
         return []
     chosen: list[int] = []
     if wf is not None:
-        state = state_of_periods(have, wf)
+        state = state_of_windows(have, wf)
         for s in STATES:
             cand = have[state == s]
             if cand.size:
@@ -273,14 +390,14 @@ def pick_orbits(run: Run, wf: WindowFlags | None, n: int = 4) -> list[int]:
     return sorted(chosen[:n])
 
 
-def plot_orbits(run: Run, wf: WindowFlags | None, path: Path) -> dict:
+def figure_orbits(run: Run, wf: WindowFlags | None):
     plt = _plt()
     picks = pick_orbits(run, wf)
     have = np.array(sorted(run.windows))
     fig, axes = plt.subplots(
-        1, len(picks), figsize=(3.6 * len(picks), 3.6), squeeze=False, constrained_layout=True
+        1, len(picks), figsize=(3.6 * len(picks), 3.6), squeeze=False, layout="constrained"
     )
-    state = state_of_periods(np.array(picks), wf) if picks else []
+    state = state_of_windows(np.array(picks), wf) if picks else []
     drawn_forecasts = 0
     for ax, p, s in zip(axes[0], picks, state, strict=True):
         w = run.windows[p]
@@ -299,113 +416,198 @@ def plot_orbits(run: Run, wf: WindowFlags | None, path: Path) -> dict:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="best")
     axes[0][0].set_ylabel("u-dot (nm/us)")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return {"windows": picks, "forecasts_drawn": drawn_forecasts}
+    return fig, {"windows": picks, "forecasts_drawn": drawn_forecasts}
 
 
-def plot_hidden_units(wf: WindowFlags, path: Path) -> dict:
+def plot_orbits(run: Run, wf: WindowFlags | None, path: Path) -> dict:
+    fig, info = figure_orbits(run, wf)
+    _save(fig, path)
+    return info
+
+
+def figure_hidden_units(run: Run, wf: WindowFlags):
+    """The selected units' mean |c_t| of each analysed window over signal time (blank
+    where no window was analysed), the drive frequency beside it."""
     plt = _plt()
-    fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True, constrained_layout=True)
-    x = np.arange(wf.period_index.size)
+    order = np.argsort(wf.period_index, kind="stable")
+    clock = signal_clock(run)
+    x = clock(wf.period_index[order]) if clock else wf.period_index[order].astype(float)
+    fig, axes = plt.subplots(2, 1, figsize=(11, 6), sharex=True, layout="constrained")
     for ax, mode in zip(axes, (2, 3), strict=True):
-        a = wf.activation[mode]
-        im = ax.imshow(
-            a.T,
-            aspect="auto",
-            interpolation="nearest",
-            origin="lower",
-            cmap="magma",
-            extent=(-0.5, x.size - 0.5, -0.5, a.shape[1] - 0.5),
+        a = wf.activation[mode][order]
+        edges, cols = cells(x, a)
+        im = ax.pcolormesh(
+            edges, np.arange(a.shape[1] + 1) - 0.5, cols.T, cmap="magma", shading="flat"
         )
+        ax.set_facecolor("0.75")  # no window analysed: unlike any colour of the map
         ax.set_yticks(range(a.shape[1]), [str(u) for u in wf.units[mode]])
-        ax.set_ylabel(f"mode {mode} units")
+        ax.set_ylabel(f"mode {mode}: unit")
         fig.colorbar(im, ax=ax, label="mean |c_t|")
         twin = ax.twinx()
-        twin.plot(x, wf.drive_frequency_hz / 1e3, color="c", lw=0.8)
-        twin.set_ylabel("drive (kHz)", color="c")
-    axes[1].set_xlabel("analysed window")
-    axes[0].set_title("hidden units selected for each mode: mean |c_t| per window")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return {"windows": int(x.size), "units": {k: list(v) for k, v in wf.units.items()}}
+        twin.plot(
+            *broken(x, wf.drive_frequency_hz[order] / 1e3, wide_gaps(x)[0]),
+            color="c",
+            lw=0.8,
+        )
+        twin.set_ylabel("drive frequency (kHz)", color="c")
+    axes[1].set_xlabel(TIME if clock else NO_TIME)
+    axes[0].set_title(
+        f"hidden units selected for each mode: mean |c_t| in each of {x.size:,} analysed "
+        "windows (grey: none analysed)",
+        fontsize=10,
+    )
+    return fig, {
+        "windows": int(x.size),
+        "units": {k: list(v) for k, v in wf.units.items()},
+        "x": "time" if clock else "period index",
+    }
 
 
-def plot_timeline(run: Run, wf: WindowFlags | None, path: Path) -> dict:
+def plot_hidden_units(run: Run, wf: WindowFlags, path: Path) -> dict:
+    fig, info = figure_hidden_units(run, wf)
+    _save(fig, path)
+    return info
+
+
+def truth_spans(truth: list[m.Truth], mode: int) -> list[tuple[int, int]]:
+    """(first sample, samples) of each stretch where the truth has ``mode`` active,
+    contiguous steps merged."""
+    spans: list[list[int]] = []
+    for t in sorted(truth, key=lambda t: t.first_sample):
+        if getattr(t, f"mode{mode}_active"):
+            if spans and spans[-1][0] + spans[-1][1] == t.first_sample:
+                spans[-1][1] += t.n_samples
+            else:
+                spans.append([t.first_sample, t.n_samples])
+    return [(a, n) for a, n in spans]
+
+
+COLOURS = {2: "tab:orange", 3: "tab:blue"}
+
+
+def figure_timeline(run: Run, wf: WindowFlags | None):
+    """Drive frequency, the truth's mode activity (a lane per mode) and the flag
+    probabilities over signal time; the alerts as vertical lines through all three."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
     plt = _plt()
     p = periods_of(run)
     fs = run.sample_rate_hz or 250e6
-    if p:
-        order = np.argsort(p["period_index"])
-        pi, t_of = p["period_index"][order], p["start_sample"][order] / fs
+    clock = signal_clock(run)
 
-        def time_of(period):
-            return np.interp(period, pi, t_of)
-    else:
+    def time_of(period):
+        return clock(period) if clock else np.asarray(period, float)
 
-        def time_of(period):
-            return np.asarray(period, float)
-
-    fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True, constrained_layout=True)
+    fig, axes = plt.subplots(
+        3, 1, figsize=(11, 7), sharex=True, height_ratios=(3, 1, 3), layout="constrained"
+    )
+    handles: list = []
     ax = axes[0]
     if p:
-        ax.plot(t_of * 1e3, p["drive_frequency_hz"][order] / 1e3, color="k", lw=0.8)
-    ax.set_ylabel("drive frequency (kHz)")
-    colours = {2: "tab:orange", 3: "tab:blue"}
-    for t in sorted(run.truth, key=lambda t: t.first_sample):
-        for mode, active in ((2, t.mode2_active), (3, t.mode3_active)):
-            if active:
-                ax.axvspan(
-                    t.first_sample / fs * 1e3,
-                    (t.first_sample + t.n_samples) / fs * 1e3,
-                    ymin=0 if mode == 2 else 0.5,
-                    ymax=0.5 if mode == 2 else 1,
-                    color=colours[mode],
-                    alpha=0.15,
-                    lw=0,
-                )
-    ax.set_title(
-        "truth: shaded where mode 2 (lower half) / mode 3 (upper half) is active"
-        if run.truth
-        else "no truth in this recording"
-    )
+        order = np.argsort(p["period_index"], kind="stable")[
+            :: max(1, p["period_index"].size // MAX_POINTS)
+        ]
+        t = time_of(p["period_index"][order])
+        ax.plot(*broken(t, p["drive_frequency_hz"][order] / 1e3, gaps(t)), color="k", lw=0.8)
+    ax.set_ylabel("drive frequency\n(kHz)")
     ax = axes[1]
+    for lane, mode in enumerate((2, 3)):
+        spans = truth_spans(run.truth, mode)
+        if clock:
+            spans = [(a / fs, n / fs) for a, n in spans]
+        ax.broken_barh(spans, (lane - 0.4, 0.8), color=COLOURS[mode], lw=0)
+        if run.truth:
+            handles.append(
+                Patch(color=COLOURS[mode], label=f"truth: mode {mode} active ({len(spans)} spans)")
+            )
+    ax.set_yticks((0, 1), ("mode 2", "mode 3"))
+    ax.set_ylim(-0.6, 1.6)
+    ax.set_ylabel("truth")
+    if not run.truth:
+        ax.text(0.5, 0.5, "no truth in this recording", transform=ax.transAxes, ha="center")
+    ax = axes[2]
     if wf is not None:
+        order = np.argsort(wf.period_index, kind="stable")
+        t = time_of(wf.period_index[order])
         for mode in (2, 3):
-            ax.plot(
-                time_of(wf.period_index) * 1e3,
-                wf.probability[mode],
-                color=colours[mode],
+            (line,) = ax.plot(
+                *broken(t, wf.probability[mode][order], gaps(t)),
+                color=COLOURS[mode],
                 lw=0.8,
-                label=f"mode {mode} p ({wf.source[mode]})",
+                label=f"mode {mode} probability ({wf.source[mode]})",
             )
-            ax.axhline(wf.threshold[mode], color=colours[mode], lw=0.5, ls=":")
+            handles.append(line)
+            handles.append(
+                ax.axhline(
+                    wf.threshold[mode],
+                    color=COLOURS[mode],
+                    lw=0.8,
+                    ls=":",
+                    label=f"mode {mode} threshold",
+                )
+            )
+    else:
+        ax.text(0.5, 0.5, "no flags (no modes messages)", transform=ax.transAxes, ha="center")
+    seen = set()
     for a in run.alerts:
-        t = float(time_of(a.confirmed_period_index)) * 1e3
+        t = float(time_of(a.confirmed_period_index))
+        ls = "-" if a.transition == "onset" else "--"
         for axis in axes:
-            axis.axvline(
-                t, color=colours[a.mode], ls="-" if a.transition == "onset" else "--", lw=1.2
+            axis.axvline(t, color=COLOURS[a.mode], ls=ls, lw=1.0, alpha=0.8)
+        if (a.mode, a.transition) not in seen:
+            seen.add((a.mode, a.transition))
+            handles.append(
+                Line2D(
+                    [],
+                    [],
+                    color=COLOURS[a.mode],
+                    ls=ls,
+                    label=f"alert: mode {a.mode} {a.transition}",
+                )
             )
-        axes[1].annotate(
-            f"m{a.mode} {a.transition}", (t, 1.02), fontsize=7, rotation=90, va="bottom"
-        )
-    ax.set_ylim(-0.02, 1.15)
+    ax.set_ylim(-0.02, 1.05)
     ax.set_ylabel("probability")
-    ax.set_xlabel("signal time (ms)")
-    if wf is not None:
-        ax.legend(fontsize=7, loc="center right")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return {"alerts": len(run.alerts), "truth_steps": len(run.truth)}
+    ax.set_xlabel(TIME if clock else NO_TIME)
+    axes[0].set_title(
+        f"the run over time: drive frequency, truth, flag probabilities and {len(run.alerts)} "
+        "alerts",
+        fontsize=10,
+    )
+    if handles:
+        fig.legend(handles=handles, loc="outside right upper", fontsize=8)
+    onsets = sum(a.transition == "onset" for a in run.alerts)
+    return fig, {
+        "alerts": len(run.alerts),
+        "onsets": onsets,
+        "truth_steps": len(run.truth),
+        "x": "time" if clock else "period index",
+    }
+
+
+def plot_timeline(run: Run, wf: WindowFlags | None, path: Path) -> dict:
+    fig, info = figure_timeline(run, wf)
+    _save(fig, path)
+    return info
 
 
 # --- the page --------------------------------------------------------------------------
 
 
-def make_report(path: str | Path, out_dir: str | Path, analyze: bool = False) -> dict[str, Any]:
+def default_out(path: str | Path) -> Path:
+    """The report folder of a recording when none is given: beside it, named after it
+    (``runs/a.mcap`` -> ``runs/a-report``)."""
+    p = Path(path)
+    return p.with_name(f"{p.stem}-report")
+
+
+def make_report(
+    path: str | Path, out_dir: str | Path | None = None, analyze: bool = False
+) -> dict[str, Any]:
     """Write the figures of the recording's longest run and ``index.html`` to
-    ``out_dir``; returns what was drawn (figures by name, and why any was left out)."""
-    out = output_folder(out_dir)
+    ``out_dir`` (default: ``default_out(path)``); returns what was drawn (figures by
+    name, and why any was left out) and where."""
+    out = output_folder(default_out(path) if out_dir is None else out_dir)
     runs = read(path)
     if not runs:
         raise UserError(
@@ -438,7 +640,7 @@ def make_report(path: str | Path, out_dir: str | Path, analyze: bool = False) ->
     else:
         missing["orbits.png"] = "no windows messages"
     if wf is not None and all(a.size for a in wf.activation.values()):
-        figures["hidden_units.png"] = plot_hidden_units(wf, out / "hidden_units.png")
+        figures["hidden_units.png"] = plot_hidden_units(run, wf, out / "hidden_units.png")
     else:
         missing["hidden_units.png"] = "no modes messages with activations"
     figures["timeline.png"] = plot_timeline(run, wf, out / "timeline.png")
@@ -449,10 +651,80 @@ def make_report(path: str | Path, out_dir: str | Path, analyze: bool = False) ->
         "flags": analysis or ("recorded" if wf is not None else None),
         "figures": figures,
         "missing": missing,
+        "out": str(out),
         "html": str(out / "index.html"),
     }
     (out / "index.html").write_text(page(result))
     return result
+
+
+def caption(name: str, info: dict) -> str:
+    """What a figure shows, in words: its data, its colours, and where they come from."""
+    if name == "frequency_response.png":
+        n = info["by_state"]
+        src = info["sources"]
+        every = (
+            "every period"
+            if info["drawn"] == info["periods"]
+            else f"one period in {info['periods'] // info['drawn']}"
+        )
+        flags = (
+            f"The markers are the {info['windows_drawn']:,} windows inference analysed "
+            f"(of {info['windows_analysed']:,} in the modes messages), each drawn at its own "
+            "period (right-pointing forward, left-pointing backward) and coloured by the "
+            f"alert source's flags (mode 2: {src[2]}, mode 3: {src[3]}): grey no mode "
+            f"flagged ({n['no mode flagged']:,}), orange mode 2 ({n['mode 2']:,}), blue "
+            f"mode 3 ({n['mode 3']:,}), purple both ({n['modes 2 and 3']:,}). A period "
+            "without a marker had no analysed window: the figure says nothing about its modes."
+            if src
+            else "No flags are drawn: the recording has no modes messages (afm report "
+            "--analyze analyses its raw chunks offline)."
+        )
+        return (
+            f"Amplitude (top) and minimum deflection (bottom) of the run's "
+            f"{info['periods']:,} periods against drive frequency, from the featurizer's "
+            f"periods messages: a light grey line through {every}, solid for the forward "
+            f"sweep ({info['forward']:,} periods) and dashed for the backward "
+            f"({info['backward']:,}), broken where the sweep turns or periods are missing. " + flags
+        )
+    if name == "orbits.png":
+        return (
+            f"{len(info['windows'])} recorded windows (periods "
+            f"{', '.join(str(w) for w in info['windows'])}) as orbits, deflection u (nm) "
+            "against its rate u-dot (nm/us), from the windows messages; each titled by its "
+            "drive frequency and the flags of its analysed window ('not analysed' where "
+            "inference did not analyse it). Black: the window; red dashed: the model's "
+            "forecast of the next window (pred messages); green: the window that came next "
+            f"({info['forecasts_drawn']} forecasts drawn)."
+        )
+    if name == "hidden_units.png":
+        units = info["units"]
+        x = TIME if info["x"] == "time" else NO_TIME
+        return (
+            f"Mean |c_t| of the hidden units selected for mode 2 (top: units "
+            f"{', '.join(map(str, units[2]))}) and mode 3 (bottom: units "
+            f"{', '.join(map(str, units[3]))}) in each of the {info['windows']:,} analysed "
+            f"windows (the activation in the modes messages), against {x}: dark low, "
+            "bright high, grey where no window was analysed. Cyan (right axis): the drive "
+            "frequency of each window, kHz."
+        )
+    if name == "timeline.png":
+        x = TIME if info["x"] == "time" else NO_TIME
+        truth = (
+            f"the simulator's truth ({info['truth_steps']:,} sweep steps), a bar where mode 2 "
+            "(orange) or mode 3 (blue) is active under the recorded rule"
+            if info["truth_steps"]
+            else "no truth (the recording has none)"
+        )
+        return (
+            f"Against {x}: top the drive frequency (periods messages); middle {truth}; "
+            "bottom the alert source's probability of each mode in each analysed window "
+            "(modes messages), its threshold dotted, the line broken where no window was "
+            f"analysed. Vertical lines: the {info['alerts']} alerts ({info['onsets']} onsets "
+            "solid, the clears dashed; orange mode 2, blue mode 3) at the period whose "
+            "window confirmed them."
+        )
+    return name
 
 
 def page(r: dict) -> str:
@@ -470,7 +742,7 @@ def page(r: dict) -> str:
     for name, info in r["figures"].items():
         parts.append(
             f'<figure><img src="{e(name)}" alt="{e(name)}" style="max-width:100%">'
-            f"<figcaption>{e(name)}: {e(json.dumps(info))}</figcaption></figure>"
+            f"<figcaption><b>{e(name)}</b>: {e(caption(name, info))}</figcaption></figure>"
         )
     for name, why in r["missing"].items():
         parts.append(f"<p>{e(name)} left out: {e(why)}</p>")
@@ -489,12 +761,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="afm report",
         description="Figures of a recorded run as PNG plus one HTML page (index.html, "
-        "figures linked by relative name): frequency response coloured by flags (forward "
-        "and backward sweeps apart), orbits u vs u-dot with forecasts, the hidden-unit "
-        "map, and a timeline of alerts beside the truth's mode activity.",
+        "figures linked by relative name, captions in words): the frequency response with "
+        "each analysed window's flags (forward and backward sweeps apart), orbits u vs "
+        "u-dot with forecasts, the hidden-unit map over signal time, and a timeline of "
+        "alerts beside the truth's mode activity. Prints where it wrote them as one JSON "
+        "line (out, html, figures).",
     )
     p.add_argument("file", help="a finished .mcap")
-    p.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument(
+        "-o",
+        "--out",
+        metavar="DIR",
+        help="output folder, made if missing (default: beside FILE, named after it: "
+        "runs/a.mcap -> runs/a-report/)",
+    )
     p.add_argument(
         "--analyze",
         action="store_true",
@@ -513,7 +793,12 @@ def cli(argv: list[str] | None = None) -> int:
     except (mcap_io.McapError, OSError, ValueError) as exc:
         print(f"afm report: error: {exc}", file=sys.stderr)
         return 1
-    print(json.dumps({"html": result["html"], "figures": sorted(result["figures"])}))
+    # where it went, for people and for scripts: the folder is not always the one given
+    print(
+        json.dumps(
+            {"out": result["out"], "html": result["html"], "figures": sorted(result["figures"])}
+        )
+    )
     return 0
 
 

@@ -14,7 +14,7 @@ from afm_core import messages as m
 from afm_core.features.node import FeaturizerConfig, FeaturizerNode
 from afm_core.inference import InferenceConfig, InferenceNode
 from afm_core.sim.fpga import AdcConfig, FpgaEmulator
-from replay import analyze, mcap_io
+from replay import analyze, mcap_io, report
 from replay.report import directions, make_report
 from tests.unit.test_inference import build_tiny_model
 
@@ -115,7 +115,15 @@ def test_report_writes_every_figure_and_a_page_that_links_them(tmp_path, recorde
     assert fr["forward"] == pytest.approx(0.6 * n_periods, rel=0.05)
     assert fr["backward"] == pytest.approx(0.4 * n_periods, rel=0.05)
     assert r["figures"]["orbits.png"]["forecasts_drawn"] >= 1
-    assert r["figures"]["timeline.png"] == {"alerts": counts.get("alerts", 0), "truth_steps": 10}
+    tl = r["figures"]["timeline.png"]
+    assert (tl["alerts"], tl["truth_steps"], tl["x"]) == (counts.get("alerts", 0), 10, "time")
+    # captions in words, naming the numbers the figures drew; no JSON
+    captions = re.findall(r"<figcaption>(.*?)</figcaption>", page)
+    assert len(captions) == 4
+    for c in captions:
+        assert not set("{}[]") & set(c) and "&quot;" not in c, c
+    assert f"{n_periods:,} periods" in page
+    assert f"{fr['windows_drawn']:,} windows inference analysed" in page
 
 
 def test_report_of_a_raw_only_recording_says_what_it_left_out(tmp_path, small_table):
@@ -139,3 +147,151 @@ def test_directions_follow_the_drive_frequency():
 
     f = np.array([1.0, 1.0, 2.0, 2.0, 3.0, 3.0, 2.0, 2.0, 1.0])
     assert directions(f).tolist() == [1, 1, 1, 1, 1, 1, -1, -1, -1]
+
+
+def overlapping_texts(fig) -> list[tuple[str, str]]:
+    """Pairs of the texts a drawn figure shows (tick labels of ticks in view, titles,
+    axis labels, legend entries, notes) whose boxes overlap."""
+    from matplotlib.text import Text
+
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    tick_labels, shown = set(), []
+    for ax in fig.axes:
+        for axis, limits in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
+            lo, hi = sorted(limits)
+            for tick in axis.get_major_ticks() + axis.get_minor_ticks():
+                for label in (tick.label1, tick.label2):
+                    tick_labels.add(id(label))
+                    if lo <= tick.get_loc() <= hi:
+                        shown.append(label)
+    texts = shown + [t for t in fig.findobj(Text) if id(t) not in tick_labels]
+    boxes = [
+        (t.get_text(), t.get_window_extent(r))
+        for t in texts
+        if t.get_visible() and t.get_text().strip()
+    ]
+    return [
+        (a, b) for i, (a, ba) in enumerate(boxes) for b, bb in boxes[i + 1 :] if ba.overlaps(bb)
+    ]
+
+
+def alert(run_id: str, period: int, transition: str) -> m.Alert:
+    return m.Alert(
+        schema_name="afm.Alert",
+        schema_version=1,
+        instrument="sim0",
+        run_id=run_id,
+        seq=0,
+        t_ns=0,
+        mode=2,
+        transition=transition,
+        cause="debounced",
+        drive_frequency_hz=170e3,
+        period_index=period,
+        confirmed_period_index=period,
+        window_t_ns=0,
+        probability=0.9,
+        probabilities={"harmonic": 0.9},
+        source="harmonic",
+        debounce_windows=3,
+        threshold_on={"harmonic": 0.8},
+        threshold_off={"harmonic": 0.75},
+        rule="test",
+    )
+
+
+def test_flags_are_drawn_only_at_analysed_windows():
+    """A window flagged mode 2, then periods at other frequencies with no window: the
+    flag is the window's alone (it was carried to the following periods)."""
+    import numpy as np
+
+    wf = report.WindowFlags(
+        period_index=np.array([0, 10]),
+        drive_frequency_hz=np.array([170e3, 171e3]),
+        flag={2: np.array([False, True]), 3: np.array([False, False])},
+        probability={2: np.array([0.1, 0.9]), 3: np.array([0.0, 0.0])},
+        threshold={2: 0.8, 3: 0.8},
+        source={2: "harmonic", 3: "harmonic"},
+        activation={2: np.zeros((2, 1)), 3: np.zeros((2, 1))},
+        units={2: [1], 3: [2]},
+    )
+    periods = np.arange(30)
+    assert report.state_of_windows(periods, wf).tolist() == [0] + [-1] * 9 + [2] + [-1] * 19
+    rows, state, freq = report.analysed_rows(periods, wf)
+    assert rows.tolist() == [0, 10] and state.tolist() == [0, 2]
+    assert freq.tolist() == [170e3, 171e3]
+    # a window whose period was not recorded is not drawn
+    assert report.analysed_rows(np.arange(5), wf)[0].tolist() == [0]
+
+
+def test_frequency_response_marks_no_frequency_without_an_analysed_window(recorded):
+    """Half the modes messages dropped (as under load): every marker lies at the drive
+    frequency of a window still analysed, and there are only as many as those windows."""
+    import numpy as np
+    from matplotlib.collections import PathCollection
+
+    rec, _ = recorded
+    (run,) = report.read(rec).values()
+    run.modes = run.modes[::2]
+    wf = report.window_flags(run.modes)
+    fig, info = report.figure_frequency_response(run, wf)
+    xs = np.concatenate(
+        [c.get_offsets()[:, 0] for c in fig.axes[0].collections if isinstance(c, PathCollection)]
+    )
+    assert xs.size == info["windows_drawn"] == wf.period_index.size
+    assert sum(info["by_state"].values()) == xs.size
+    assert np.all(np.isin(np.round(xs, 9), np.round(wf.drive_frequency_hz / 1e3, 9)))
+    assert not overlapping_texts(fig)
+
+
+def test_figures_have_readable_labels_visible_truth_and_time_axes(recorded):
+    rec, _ = recorded
+    (run,) = report.read(rec).values()
+    wf = report.window_flags(run.modes)
+    # alerts close together, as a run's onset and clear often are
+    p0 = int(wf.period_index[wf.period_index.size // 2])
+    run.alerts = [
+        alert(run.truth[0].run_id, p0 + k, tr) for k, tr in ((0, "onset"), (100, "clear"))
+    ]
+    fig, _ = report.figure_timeline(run, wf)
+    assert not overlapping_texts(fig)
+    labels = [h.get_label() for h in fig.legends[0].legend_handles]
+    assert any(lab.startswith("truth: mode 2 active") for lab in labels), labels
+    truth = fig.axes[1].collections
+    assert truth and all(c.get_alpha() in (None, 1.0) for c in truth)  # opaque, not faint
+    assert fig.axes[2].get_xlabel() == "signal time (s since run start)"
+    fig, info = report.figure_hidden_units(run, wf)
+    assert not overlapping_texts(fig)
+    xlabels = [ax.get_xlabel() for ax in fig.axes if ax.get_xlabel()]
+    assert "signal time (s since run start)" in xlabels
+    # the x axis spans the analysed windows' signal time, not their count
+    t = report.signal_clock(run)(wf.period_index)
+    lo, hi = fig.axes[0].get_xlim()
+    assert lo <= t.min() and hi >= t.max() and hi < t.max() + 0.1 * (t.max() - t.min())
+    assert info["windows"] == wf.period_index.size
+
+
+def test_report_goes_beside_the_recording_by_default(tmp_path, recorded):
+    import shutil
+
+    rec, _ = recorded
+    copy = tmp_path / "a.mcap"
+    shutil.copy(rec, copy)
+    out = subprocess.run(
+        [sys.executable, "-m", "afm_core.cli", "report", str(copy)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    said = json.loads(out.stdout)
+    assert said["out"] == str(tmp_path / "a-report")
+    assert (tmp_path / "a-report" / "index.html").is_file()
+    help = subprocess.run(
+        [sys.executable, "-m", "afm_core.cli", "report", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    ).stdout
+    assert "a-report" in help and "[-o DIR]" in help
