@@ -623,7 +623,11 @@ SERVICES = {
     "fpga-sim": ("services.fpga_sim", "the simulated FPGA: raw chunks, truth, control"),
     "featurizer": ("services.featurizer", "ring-buffer featurizer: periods and windows"),
     "inference": ("services.inference", "QRNN inference: forecasts, mode flags, alerts"),
-    "alerts": ("services.alerts", "print mode alerts as JSON lines (a controller's view)"),
+    "alerts": ("services.alerts", "print mode alerts, a line each (a controller's view)"),
+    "foxglove": (
+        "services.foxglove",
+        "serve the live instrument to the Foxglove app (WebSocket, ws://localhost:8765)",
+    ),
     "record": ("services.recorder", "record afm/<instrument>/** to rotating MCAP files"),
     "router": ("services.router", "a Zenoh router for machines without zenohd (scale-out)"),
     "replay": ("replay.play", "republish an MCAP recording with its original timing"),

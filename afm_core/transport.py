@@ -20,6 +20,7 @@ half the 512 KiB chunks fell back to TCP (the pool was still held by chunks in f
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import ipaddress
 import json
@@ -233,6 +234,21 @@ class TransportConfig(BaseModel):
     ] = 256
 
 
+class Subscription:
+    """A subscriber of a :class:`Session`; ``close()`` stops its callbacks (samples for it
+    then stop coming to this process: a subscriber nobody needs costs nothing)."""
+
+    def __init__(self, session: Session, sub: zenoh.Subscriber) -> None:
+        self._session, self._sub = session, sub
+
+    def close(self) -> None:
+        if self._sub is None:
+            return
+        self._session._forget(self._sub)
+        self._sub.undeclare()
+        self._sub = None
+
+
 def encoding_of(key: str) -> zenoh.Encoding:
     """What a key's samples are, for any Zenoh client: ``application/json;afm.Alert`` for
     JSON messages, ``application/octet-stream;afm.RawChunk`` for binary frames (the schema
@@ -368,8 +384,9 @@ class Session:
         self._declared.append(pub)
         return Publisher(pub, key)
 
-    def subscribe(self, key: str, callback: Callable[[str, bytes], None]) -> None:
-        """Call ``callback(key, payload)`` on Zenoh's thread for every sample."""
+    def subscribe(self, key: str, callback: Callable[[str, bytes], None]) -> Subscription:
+        """Call ``callback(key, payload)`` on Zenoh's thread for every sample, until the
+        session closes or the returned subscription is closed."""
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
@@ -377,7 +394,13 @@ class Session:
             except Exception:  # a callback must never take the session's thread down
                 log.exception("subscriber callback on %s failed", key)
 
-        self._declared.append(self._z.declare_subscriber(key, on_sample))
+        sub = self._z.declare_subscriber(key, on_sample)
+        self._declared.append(sub)
+        return Subscription(self, sub)
+
+    def _forget(self, declared: object) -> None:
+        with contextlib.suppress(ValueError):
+            self._declared.remove(declared)
 
     def inbox(self, key: str, maxsize: int = 32) -> Inbox:
         """Subscribe ``key`` into a bounded channel read by the caller's thread."""

@@ -195,9 +195,12 @@ def children(args: argparse.Namespace) -> list[Child]:
         kids.append(Child("inference", service(args, "inference", *model)))
     elif not args.no_inference:
         log.warning("no shipped model in this installation: inference not started (--model)")
-    # the first run starts once every consumer listens: none misses its start
+    if args.foxglove:
+        kids.append(Child("foxglove", service(args, "foxglove", "--port", str(args.foxglove_port))))
+    # the first run starts once every consumer listens: none misses its start (a viewer
+    # never holds the run back)
     for kid in kids:
-        if kid.name not in ("router", "fpga_sim"):
+        if kid.name not in ("router", "fpga_sim", "foxglove"):
             fpga += ["--wait-for", kid.name]
     fpga_sim.argv = service(args, "fpga_sim", *fpga, hub=True)
     return kids
@@ -373,6 +376,14 @@ def main(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.foxglove and port_in_use(args.foxglove_port):  # its exit 2 would stop everything
+        holder = port_holder(args.foxglove_port)
+        print(
+            f"afm up: error: port {args.foxglove_port} (--foxglove) is in use"
+            + (f" by {holder}" if holder else ""),
+            file=sys.stderr,
+        )
+        return 2
     stopper = Stopper()
     kids = children(args)
     for k in kids:
@@ -506,6 +517,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--model", metavar="PATH", help="inference model (default: the shipped one)")
     p.add_argument("--no-inference", action="store_true", help="do not start inference")
+    p.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="also serve the live view to the Foxglove app (afm foxglove; docs/foxglove.md)",
+    )
+    p.add_argument(
+        "--foxglove-port",
+        type=int,
+        default=8765,
+        metavar="PORT",
+        help="its WebSocket port on localhost (default: %(default)s)",
+    )
     p.add_argument(
         "--max-restarts",
         type=int,

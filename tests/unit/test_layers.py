@@ -12,6 +12,7 @@ ALLOWED = {
     "zenoh": {"afm_core/transport.py"},
     "mcap": {"replay/mcap_io.py"},
     "torch": {"afm_core/model", "services/inference.py", "replay/analyze.py"},
+    "foxglove": {"services/foxglove.py"},
 }
 
 

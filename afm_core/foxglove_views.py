@@ -1,0 +1,404 @@
+"""What the Foxglove bridge shows: the instrument's messages reduced to a few thousand
+points a second a person can watch. Pure: no I/O, no clock (times come with the calls).
+
+Three views, each a pydantic model (its JSON Schema is the Foxglove channel's schema):
+
+- :class:`DeflectionEnvelope`: the raw deflection as a min/max envelope, one point per
+  ``1 / buckets_per_s`` of *sample* time (default 1 ms: 2000 numbers a second, min and
+  max, where every chunk is given to it). Min/max, not plain decimation: at 250 MS/s a
+  166 kHz oscillation decimated to 1 kHz is aliased into points that fall anywhere
+  between its extremes, while min and max of each bucket are the oscillation's envelope:
+  the amplitude, and the deepest deflection (how hard the tip taps) exactly, whatever
+  the decimation.
+- :class:`FrequencyResponse`: per-period amplitude, minimum and harmonics averaged over
+  the periods of one drive frequency, at most ``points_per_s`` points a second of sample
+  time (and one point per sweep step at least: a point never mixes two drive
+  frequencies). Plotted against ``drive_frequency_hz`` it is the live frequency response
+  of the sweep.
+- :class:`ModeFlagsView`: the last window of each Modes batch, flattened (mode 2 and 3
+  probability and flag of the alert source, every source's probability).
+
+Input that cannot be shown (NaN, a sample rate that would make a bucket per sample, a
+time that does not fit a log time) raises :class:`afm_core.messages.MessageError` with a
+short reason the bridge counts; the view's state is left as it was.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, ClassVar
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from afm_core import messages as m
+
+#: the sources ``both`` combines (as ``afm_core.inference.BOTH``; not imported from
+#: there: that module loads torch, which the bridge does without)
+BOTH = ("qrnn", "harmonic")
+#: most points one message may make: more is a forged or misconfigured stream, refused
+MAX_POINTS_PER_MESSAGE = 1024
+_MAX_NS = (1 << 63) - 1
+
+
+def _f(description: str, **kw: Any) -> Any:
+    return Field(description=description, **kw)
+
+
+class View(BaseModel):
+    """A point of a view (frozen; NaN and infinity are refused, never sent as JSON)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    SCHEMA: ClassVar[str] = ""
+
+    @classmethod
+    def json_schema(cls) -> dict[str, Any]:
+        """The model's JSON Schema, titled with the view's schema name (Foxglove shows
+        the title as the channel's schema)."""
+        return {**cls.model_json_schema(), "title": cls.SCHEMA}
+
+
+class DeflectionEnvelope(View):
+    """Min, max and mean of the deflection over one bucket of sample time."""
+
+    SCHEMA: ClassVar[str] = "afm.view.DeflectionEnvelope"
+
+    run_id: Annotated[str, _f("Run the samples belong to")]
+    t_s: Annotated[float, _f("Start of the bucket, s of sample time since run start")]
+    duration_s: Annotated[float, _f("Length of the bucket, s", gt=0)]
+    min_nm: Annotated[float, _f("Smallest deflection in the bucket, nm")]
+    max_nm: Annotated[float, _f("Largest deflection in the bucket, nm")]
+    mean_nm: Annotated[float, _f("Mean deflection over the samples seen, nm")]
+    samples: Annotated[int, _f("Samples seen in the bucket", gt=0)]
+    coverage: Annotated[
+        float,
+        _f(
+            "Share of the bucket's samples seen (below 1: chunks lost, thinned by the "
+            "bridge, or the bucket cut short by a run change)",
+            gt=0,
+            le=1,
+        ),
+    ]
+    drive_frequency_hz: Annotated[float, _f("Drive frequency of the bucket's last chunk, Hz")]
+
+
+class FrequencyResponse(View):
+    """Per-period scalars averaged over consecutive periods of one drive frequency."""
+
+    SCHEMA: ClassVar[str] = "afm.view.FrequencyResponse"
+
+    run_id: Annotated[str, _f("Run the periods belong to")]
+    drive_frequency_hz: Annotated[float, _f("Mean drive frequency of the periods averaged, Hz")]
+    t_s: Annotated[float, _f("Start of the first period averaged, s of sample time")]
+    periods: Annotated[int, _f("Periods averaged", gt=0)]
+    first_period_index: Annotated[int, _f("period_index of the first of them")]
+    amplitude_nm: Annotated[float, _f("Mean amplitude (max u - min u) / 2, nm")]
+    min_deflection_nm: Annotated[float, _f("Mean of each period's minimum deflection, nm")]
+    mean_deflection_nm: Annotated[float, _f("Mean deflection, nm")]
+    harmonics_nm: Annotated[
+        dict[str, float],
+        _f("Mean amplitude of u at each harmonic of the drive, nm: h<order> (h1, h6, h17...)"),
+    ]
+
+
+class ModeFlagsView(View):
+    """The mode flags of the last window of a Modes batch, flat for plotting."""
+
+    SCHEMA: ClassVar[str] = "afm.view.ModeFlags"
+
+    run_id: Annotated[str, _f("Run the windows belong to")]
+    period_index: Annotated[int, _f("Period index of the last window")]
+    drive_frequency_hz: Annotated[float, _f("Drive frequency of the last window, Hz")]
+    windows: Annotated[int, _f("Windows in the batch", ge=1)]
+    mode2_source: Annotated[str, _f("What mode 2's alerts follow (a source, or both)")]
+    mode2_probability: Annotated[
+        float, _f("Mode 2 probability of the alert source, last window (both: the weaker)")
+    ]
+    mode2_active: Annotated[bool, _f("Mode 2 flag of the alert source, last window (both: and)")]
+    mode2_active_share: Annotated[
+        float, _f("Share of the batch's windows whose mode 2 alert-source flag is on")
+    ]
+    mode2_probabilities: Annotated[dict[str, float], _f("Every source's, last window")]
+    mode3_source: Annotated[str, _f("What mode 3's alerts follow (a source, or both)")]
+    mode3_probability: Annotated[
+        float, _f("Mode 3 probability of the alert source, last window (both: the weaker)")
+    ]
+    mode3_active: Annotated[bool, _f("Mode 3 flag of the alert source, last window (both: and)")]
+    mode3_active_share: Annotated[
+        float, _f("Share of the batch's windows whose mode 3 alert-source flag is on")
+    ]
+    mode3_probabilities: Annotated[dict[str, float], _f("Every source's, last window")]
+    forecast_nrmse: Annotated[
+        float | None, _f("Forecast error of the last window (null: none yet)")
+    ] = None
+
+
+Point = tuple[int, View]  # (log time, ns since the Unix epoch; the view)
+
+
+def _log_time(t_ns: float) -> int:
+    if not (math.isfinite(t_ns) and 0 <= t_ns <= _MAX_NS):
+        raise m.MessageError("implausible_time", f"log time {t_ns!r} ns")
+    return int(t_ns)
+
+
+class RateGate:
+    """A token bucket: ``take(now_s)`` says whether one more item fits ``rate`` a second
+    (bursts of up to ``burst`` items pass: Zenoh delivers a stream in bursts)."""
+
+    def __init__(self, rate: float, burst: float | None = None) -> None:
+        if not rate > 0:
+            raise ValueError(f"rate must be > 0, not {rate}")
+        self.rate = float(rate)
+        self.burst = float(burst if burst is not None else max(1.0, rate / 10))
+        self._tokens = self.burst
+        self._t: float | None = None
+
+    def take(self, now_s: float) -> bool:
+        if self._t is not None:
+            self._tokens = min(self.burst, self._tokens + (now_s - self._t) * self.rate)
+        self._t = now_s
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        return False
+
+
+class Envelope:
+    """The raw deflection as min/max per bucket of ``buckets_per_s`` of sample time.
+
+    Buckets lie on a grid of absolute sample indices (``first_sample // bucket``), so a
+    bucket gathers whatever chunks of its span arrive, whatever their size; one that
+    got no chunk (thinned, lost) is no point at all, one that got some says how much
+    in ``coverage``. A bucket is sent when a chunk past it arrives; a new run, another
+    sample rate or a chunk that goes back sends the open one and starts again.
+    """
+
+    def __init__(self, buckets_per_s: float = 1000.0) -> None:
+        if not buckets_per_s > 0:
+            raise ValueError(f"buckets_per_s must be > 0, not {buckets_per_s}")
+        self.buckets_per_s = buckets_per_s
+        self._key: tuple[str, float] | None = None  # (run id, sample rate)
+        self._bucket = 1  # samples a bucket
+        self._end = 0  # sample index after the last chunk taken
+        self._open: dict[str, Any] | None = None  # the bucket being filled
+        self._last_t = 0
+
+    def add(self, chunk: m.RawChunk, samples: np.ndarray) -> list[Point]:
+        """The buckets ``chunk`` completes. ``samples``: its int16 ADC counts."""
+        fs = chunk.sample_rate_hz
+        bucket = max(1, round(fs / self.buckets_per_s))
+        start, n = chunk.first_sample, chunk.n_samples
+        b0, b1 = start // bucket, (start + n - 1) // bucket
+        if b1 - b0 + 1 > MAX_POINTS_PER_MESSAGE:
+            raise m.MessageError("too_many_points", f"{b1 - b0 + 1} buckets in one chunk")
+        # a chunk is published as its last sample is taken: its first was n / fs before
+        _log_time(chunk.t_ns - 1e9 * n / fs)
+        out: list[Point] = []
+        key = (chunk.run_id, fs)
+        if key != self._key or start < self._end:
+            out += self.flush()
+            self._key, self._bucket = key, bucket
+        scale = chunk.volts_per_lsb * chunk.nm_per_volt
+        starts = np.arange(b0, b1 + 1, dtype=np.int64) * bucket - start
+        starts[0] = 0
+        lo = np.minimum.reduceat(samples, starts) * scale
+        hi = np.maximum.reduceat(samples, starts) * scale
+        total = np.add.reduceat(samples, starts, dtype=np.int64) * scale
+        counts = np.diff(np.append(starts, n))
+        for j in range(b1 - b0 + 1):
+            b = b0 + j
+            if self._open is not None and self._open["b"] != b:
+                out += self.flush()
+            if self._open is None:
+                self._open = {
+                    "b": b,
+                    "run": chunk.run_id,
+                    "min": float(lo[j]),
+                    "max": float(hi[j]),
+                    "sum": float(total[j]),
+                    "n": int(counts[j]),
+                    # when the first sample of it seen was taken (the log time)
+                    "t_ns": chunk.t_ns - round(1e9 * (start + n - max(b * bucket, start)) / fs),
+                }
+            else:
+                o = self._open
+                o["min"] = min(o["min"], float(lo[j]))
+                o["max"] = max(o["max"], float(hi[j]))
+                o["sum"] += float(total[j])
+                o["n"] += int(counts[j])
+            self._open["f"] = chunk.drive_frequency_hz
+        self._end = start + n
+        # the last bucket stays open unless the chunk ended it
+        if self._open is not None and (self._open["b"] + 1) * bucket <= self._end:
+            out += self.flush()
+        return out
+
+    def flush(self) -> list[Point]:
+        """The open bucket, if any (sent as it is: its coverage says how full)."""
+        o, self._open = self._open, None
+        if o is None or self._key is None:
+            return []
+        fs, bucket = self._key[1], self._bucket
+        t = max(_log_time(o["t_ns"]), self._last_t + 1)
+        self._last_t = t
+        point = DeflectionEnvelope(
+            run_id=o["run"],
+            t_s=o["b"] * bucket / fs,
+            duration_s=bucket / fs,
+            min_nm=o["min"],
+            max_nm=o["max"],
+            mean_nm=o["sum"] / o["n"],
+            samples=o["n"],
+            coverage=min(1.0, o["n"] / bucket),
+            drive_frequency_hz=o["f"],
+        )
+        return [(t, point)]
+
+
+class Response:
+    """Per-period scalars averaged into frequency-response points: consecutive periods of
+    one drive frequency within one bucket of ``1 / points_per_s`` of sample time. A
+    point is sent when a period outside it arrives (another frequency, a later bucket,
+    another run or producer). One drive frequency: within ``FREQ_TOLERANCE`` of the
+    point's first period (the featurizer's per-period frequency wanders in its last
+    digits: 164999.99998 Hz beside 165000.0; compared exactly, every period was a point).
+    """
+
+    #: relative: 0.17 Hz at 166 kHz, three orders below any sweep step
+    FREQ_TOLERANCE = 1e-6
+
+    def __init__(self, points_per_s: float = 100.0) -> None:
+        if not points_per_s > 0:
+            raise ValueError(f"points_per_s must be > 0, not {points_per_s}")
+        self.points_per_s = points_per_s
+        self._open: dict[str, Any] | None = None
+        self._last_t = 0
+
+    def add(self, msg: m.PeriodScalars, arrays: dict[str, np.ndarray]) -> list[Point]:
+        """The points the periods of ``msg`` complete."""
+        p = msg.n_periods
+        if p == 0:
+            return []
+        names = ("amplitude_nm", "min_deflection_nm", "mean_deflection_nm", "harmonics_nm")
+        values = {n: arrays[n].astype(np.float64) for n in names}
+        freq = arrays["drive_frequency_hz"]
+        start = arrays["start_sample"]
+        if not (
+            all(np.isfinite(v).all() for v in values.values())
+            and np.isfinite(freq).all()
+            and np.isfinite(start).all()
+        ):
+            raise m.MessageError("not_finite", "NaN or infinity in a period's scalars")
+        fs = msg.sample_rate_hz
+        t_ns = _log_time(msg.source_t_ns or msg.t_ns)
+        bucket = np.floor(start * (self.points_per_s / fs))
+        step = np.abs(np.diff(freq)) > self.FREQ_TOLERANCE * np.abs(freq[1:])
+        cut = np.flatnonzero(step | (np.diff(bucket) != 0)) + 1
+        edges = np.concatenate(([0], cut))
+        if edges.size > MAX_POINTS_PER_MESSAGE:
+            raise m.MessageError("too_many_points", f"{edges.size} points in one message")
+        values["drive_frequency_hz"] = freq.astype(np.float64)
+        sums = {n: np.add.reduceat(v, edges, axis=0) for n, v in values.items()}
+        counts = np.diff(np.append(edges, p))
+        stream = (msg.run_id, msg.producer, fs, tuple(msg.harmonic_orders))
+        out: list[Point] = []
+        for j, i in enumerate(edges):
+            f, key = float(freq[i]), (stream, float(bucket[i]))
+            o = self._open
+            if o is not None and (
+                o["key"] != key or abs(f - o["f"]) > self.FREQ_TOLERANCE * abs(o["f"])
+            ):
+                out += self.flush()
+            if self._open is None:
+                self._open = {
+                    "key": key,
+                    "f": f,
+                    "orders": list(msg.harmonic_orders),
+                    "run": msg.run_id,
+                    "t_s": float(start[i]) / fs,
+                    "first": int(arrays["period_index"][i]),
+                    "n": 0,
+                    "sums": dict.fromkeys(values, 0.0),
+                }
+            o = self._open
+            o["n"] += int(counts[j])
+            for n in values:
+                o["sums"][n] = o["sums"][n] + sums[n][j]
+            o["t_ns"] = t_ns
+        return out
+
+    def flush(self) -> list[Point]:
+        """The open point, if any."""
+        o, self._open = self._open, None
+        if o is None:
+            return []
+        n, s = o["n"], o["sums"]
+        t = max(o["t_ns"], self._last_t + 1)
+        self._last_t = t
+        point = FrequencyResponse(
+            run_id=o["run"],
+            drive_frequency_hz=float(s["drive_frequency_hz"]) / n,
+            t_s=o["t_s"],
+            periods=n,
+            first_period_index=o["first"],
+            amplitude_nm=float(s["amplitude_nm"]) / n,
+            min_deflection_nm=float(s["min_deflection_nm"]) / n,
+            mean_deflection_nm=float(s["mean_deflection_nm"]) / n,
+            harmonics_nm={
+                f"h{order}": float(v) / n
+                for order, v in zip(o["orders"], s["harmonics_nm"], strict=True)
+            },
+        )
+        return [(t, point)]
+
+
+def _alert_flag(flags: m.ModeFlags, row: int) -> tuple[float, bool]:
+    """(probability, flag) of the alert source at window ``row`` (both: the weaker, and)."""
+    src = flags.alert_source
+    sources = [s for s in BOTH if s in flags.probability] if src == "both" else [src]
+    sources = [s for s in sources if s in flags.probability and s in flags.active]
+    if not sources:
+        raise m.MessageError("unknown_source", f"alert source {src!r} not among the flags")
+    try:
+        p = min(flags.probability[s][row] for s in sources)
+        on = all(flags.active[s][row] for s in sources)
+    except IndexError:
+        raise m.MessageError("wrong_length", "a flag list shorter than n_windows") from None
+    return p, on
+
+
+def _share(flags: m.ModeFlags, n: int) -> float:
+    return sum(_alert_flag(flags, r)[1] for r in range(n)) / n
+
+
+def mode_flags(msg: m.Modes) -> Point:
+    """The last window of a Modes batch as one flat point (log time: its publish time)."""
+    last = msg.n_windows - 1
+    if min(len(msg.period_index), len(msg.drive_frequency_hz)) < msg.n_windows:
+        raise m.MessageError("wrong_length", "a window list shorter than n_windows")
+    values: dict[str, Any] = {}
+    for mode, flags in ((2, msg.mode2), (3, msg.mode3)):
+        p, on = _alert_flag(flags, last)
+        try:
+            every = {s: v[last] for s, v in flags.probability.items()}
+        except IndexError:
+            raise m.MessageError("wrong_length", "a probability list too short") from None
+        values |= {
+            f"mode{mode}_source": flags.alert_source,
+            f"mode{mode}_probability": p,
+            f"mode{mode}_active": on,
+            f"mode{mode}_active_share": _share(flags, msg.n_windows),
+            f"mode{mode}_probabilities": every,
+        }
+    nrmse = msg.forecast_nrmse[last] if len(msg.forecast_nrmse) > last else None
+    point = ModeFlagsView(
+        run_id=msg.run_id,
+        period_index=msg.period_index[last],
+        drive_frequency_hz=msg.drive_frequency_hz[last],
+        windows=msg.n_windows,
+        forecast_nrmse=nrmse,
+        **values,
+    )
+    return _log_time(msg.t_ns), point
