@@ -637,68 +637,52 @@ def settings_from_args(args: argparse.Namespace) -> FpgaSimSettings:
     )
 
 
-class _Starting:
-    """What status says while the sweep's orbits are computed, before the service is
-    built (a minute for a long sweep: afm up shows the progress)."""
-
-    def __init__(self, steps: int) -> None:
-        self.steps, self.done = steps, 0
-        self.svc: FpgaSim | None = None
-
-    def step(self, n: int) -> None:
-        self.done += n
-
-    def counters(self) -> Counter[str]:
-        return self.svc.counters if self.svc is not None else Counter()
-
-    def state(self) -> str:
-        return self.svc.state if self.svc is not None else "computing orbits"
-
-    def run_id(self) -> str:
-        return self.svc.run_id if self.svc is not None else ""
-
-    def gauges(self) -> dict[str, float]:
-        if self.svc is not None:
-            return self.svc.gauges()
-        return {"orbits_progress": self.done / max(self.steps, 1)}
+#: the status key fpga_sim beats on while it computes its sweep's orbits, before it is
+#: built: apart from its own, so that a status of fpga_sim still means it answers control
+ORBITS = SERVICE + ".orbits"
 
 
 def main(settings: FpgaSimSettings, transport: TransportConfig, quiet: bool = False) -> int:
     stopper = Stopper()
     steps = check_sweep(settings.sim, settings.adc, settings.sweep, settings.sweep_budget)
-    starting = _Starting(steps)
-    progress = None
-    if not quiet:
-        from afm_core.cli import progress_bars
+    done = [0]
+    from afm_core.cli import progress_bars
 
-        bar = progress_bars(False)("steady orbits", steps)
+    bar = progress_bars(quiet)("steady orbits", steps)
 
-        def progress(n: int) -> None:
-            starting.step(n)
-            if bar is not None:
-                bar(n)
+    def progress(n: int) -> None:
+        done[0] += n
+        if bar is not None:
+            bar(n)
 
-    with (
-        Session(transport) as session,
-        StatusBeat(
+    with Session(transport) as session:
+        # the orbits take seconds to a minute: afm up shows their progress meanwhile
+        with StatusBeat(
+            session,
+            settings.instrument,
+            ORBITS,
+            Counter,
+            lambda: "computing orbits",
+            gauges=lambda: {"orbits_progress": done[0] / max(steps, 1)},
+        ):
+            try:
+                table = compute_table(settings, quiet=True, progress=progress)
+            except ValueError as exc:
+                print(f"fpga_sim: error: the sweep cannot be played: {exc}", file=sys.stderr)
+                return 2
+        if stopper.stopped:
+            return 0
+        svc = FpgaSim(settings, session, Pacer(settings.pace), table)
+        with StatusBeat(
             session,
             settings.instrument,
             SERVICE,
-            starting.counters,
-            starting.state,
-            starting.run_id,
-            gauges=starting.gauges,
-        ),
-    ):
-        try:
-            table = compute_table(settings, quiet=True, progress=progress or starting.step)
-        except ValueError as exc:
-            print(f"fpga_sim: error: the sweep cannot be played: {exc}", file=sys.stderr)
-            return 2
-        if stopper.stopped:
-            return 0
-        starting.svc = svc = FpgaSim(settings, session, Pacer(settings.pace), table)
-        return svc.serve(stopper)
+            lambda: svc.counters,
+            lambda: svc.state,
+            lambda: svc.run_id,
+            gauges=svc.gauges,
+        ):
+            return svc.serve(stopper)
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -342,14 +342,16 @@ class StatusLine:
         )
 
     def waiting(self, kids: list[Child]) -> str:
-        """Start-up: each child's state as its status says (or that none came yet)."""
+        """Start-up: each child's state as its status says (or that none came yet; for
+        fpga_sim, its orbits' progress while it computes them)."""
         with self.lock:
             latest = dict(self.latest)
-        return ", ".join(
-            f"{k.name} {_state(latest[k.name]) if k.name in latest else 'starting'}"
-            for k in kids
-            if k.name != "router"
-        )
+
+        def state(name: str) -> str:
+            st = latest.get(name) or latest.get(f"{name}.orbits")
+            return _state(st) if st is not None else "starting"
+
+        return ", ".join(f"{k.name} {state(k.name)}" for k in kids if k.name != "router")
 
     def as_json(self) -> str:
         """For machines (``--status json``): every child's latest status, one line."""

@@ -292,10 +292,10 @@ def test_status_line_fits_100_columns_and_says_what_a_person_needs() -> None:
         "starting, recorder starting"
     )
     line.on_status(
-        "afm/sim0/status/fpga_sim",
-        _status("fpga_sim", state="computing orbits", gauges={"orbits_progress": 0.45}),
+        "afm/sim0/status/fpga_sim.orbits",
+        _status("fpga_sim.orbits", state="computing orbits", gauges={"orbits_progress": 0.45}),
     )
-    assert line.line(kids).startswith("fpga_sim computing orbits 45%")
+    assert line.line(kids).startswith("waiting for the services: fpga_sim computing orbits 45%")
     for name, fields in BUSY.items():
         line.on_status(f"afm/sim0/status/{name}", _status(name, **fields))
     rec = {"rates": {"written_bytes": 24e6}}
