@@ -142,7 +142,8 @@ def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
             180,
             "an alert after inference came back",
         )
-        assert dict(watch.restarts) == dict.fromkeys(services, 1)
+        # (fpga_sim's restart also beat again on status/fpga_sim.orbits: not a service)
+        assert {s: watch.restarts[s] for s in services} == dict.fromkeys(services, 1)
     finally:
         if watch:
             watch.session.close()
