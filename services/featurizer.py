@@ -43,7 +43,7 @@ def serve(
     while not stopper.stopped:
         item = inbox.get(timeout=0.2)
         node.counters["raw_via_shm"] = inbox.via_shm
-        resume.save(node.position)
+        resume.save(node.position())
         if item is None:
             continue
         t0 = time.perf_counter()
@@ -53,7 +53,7 @@ def serve(
             pubs[name].put(m.encode(msg, arrays))
         node.counters["process_us"] += int(1e6 * (t1 - t0))
         node.counters["publish_us"] += int(1e6 * (time.perf_counter() - t1))
-    resume.save(node.position, force=True)
+    resume.save(node.position(), force=True)
     return 0
 
 

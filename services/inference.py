@@ -98,7 +98,7 @@ def serve(
         for payload, t_ns in rx.drain():
             publish(node.ingest(payload, t_ns))
         node.counters["receiver_overflow"] = rx.overflow
-        resume.save(node.position)
+        resume.save(node.position())
         if node.due(time.time_ns()):
             t0 = time.perf_counter()
             batch = node.analyse()
@@ -110,7 +110,7 @@ def serve(
             node.counters["model_us"] += int(1e6 * (t1 - t0))
             node.counters["publish_us"] += int(1e6 * (time.perf_counter() - t1))
     publish(node.close(time.time_ns()))
-    resume.save(node.position, force=True)
+    resume.save(node.position(), force=True)
     return 0
 
 
