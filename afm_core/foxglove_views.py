@@ -31,6 +31,7 @@ from typing import Annotated, Any, ClassVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from afm_core import keys
 from afm_core import messages as m
 
 #: the sources ``both`` combines (as ``afm_core.inference.BOTH``; not imported from
@@ -134,6 +135,50 @@ class ModeFlagsView(View):
     ] = None
 
 
+class Orbit(View):
+    """One period's deflection and its derivative against drive phase: a window the model
+    read (windows) or the period it forecast (pred). Plotted against its index (Foxglove's
+    Plot panel, x axis "index" of ``u_nm``), it is the orbit as the model sees it."""
+
+    SCHEMA: ClassVar[str] = "afm.view.Orbit"
+
+    run_id: Annotated[str, _f("Run the period belongs to")]
+    period_index: Annotated[
+        int, _f("Period index since run start (pred: the forecast period, window + 1)")
+    ]
+    drive_frequency_hz: Annotated[float, _f("Drive frequency of the period, Hz")]
+    what: Annotated[str, _f("window: what the model read; forecast: what it predicted")]
+    phase_rad: Annotated[list[float], _f("Drive phase of each point, rad (0 to 2 pi)")]
+    u_nm: Annotated[list[float], _f("Deflection at each phase, nm")]
+    udot_nm_per_s: Annotated[list[float], _f("Its time derivative, nm/s")]
+
+
+#: view schema name -> its class (what a recording's view channels may carry)
+BY_SCHEMA: dict[str, type[View]] = {
+    c.SCHEMA: c for c in (DeflectionEnvelope, FrequencyResponse, ModeFlagsView, Orbit)
+}
+
+#: key name -> (the view's name under it, its class): a view's topic is
+#: "/" + key(instrument, key name) + "/" + view name, the same live and recorded
+VIEWS: dict[str, tuple[str, type[View]]] = {
+    keys.RAW: ("envelope", DeflectionEnvelope),
+    keys.PERIODS: ("response", FrequencyResponse),
+    keys.MODES: ("flags", ModeFlagsView),
+    keys.WINDOWS: ("orbit", Orbit),
+    keys.PRED: ("orbit", Orbit),
+}
+
+
+def view_topic(instrument: str, name: str) -> str:
+    """The Foxglove topic of the view of key name ``name`` (``raw``: /afm/<i>/raw/envelope)."""
+    return f"/{keys.key(instrument, name)}/{VIEWS[name][0]}"
+
+
+def is_view_topic(topic: str) -> bool:
+    """Whether a recorded topic is a view (a Foxglove topic, "/" first), not a Zenoh key."""
+    return topic.startswith("/")
+
+
 Point = tuple[int, View]  # (log time, ns since the Unix epoch; the view)
 
 
@@ -159,7 +204,7 @@ class RateGate:
         if self._t is not None:
             self._tokens = min(self.burst, self._tokens + (now_s - self._t) * self.rate)
         self._t = now_s
-        if self._tokens >= 1.0:
+        if self._tokens >= 1.0 - 1e-6:  # one exactly 1 / rate after the last passes
             self._tokens -= 1.0
             return True
         return False
@@ -402,3 +447,94 @@ def mode_flags(msg: m.Modes) -> Point:
         **values,
     )
     return _log_time(msg.t_ns), point
+
+
+def orbit(msg: m.PeriodWindows | m.Forecast, arrays: dict[str, np.ndarray], row: int = -1) -> Point:
+    """Window ``row`` of a windows or forecast message as an :class:`Orbit` (log time:
+    the message's publish time)."""
+    forecast = isinstance(msg, m.Forecast)
+    data = arrays["forecast" if forecast else "windows"]
+    n = msg.n_windows
+    if n == 0:
+        raise m.MessageError("empty", "no window in the message")
+    if msg.points_per_period > MAX_POINTS_PER_MESSAGE:
+        raise m.MessageError("too_many_points", f"{msg.points_per_period} points a period")
+    if data.shape[1] < 2:
+        raise m.MessageError("wrong_shape", f"{data.shape[1]} channels, u and u-dot needed")
+    row = row % n
+    u, du = data[row, 0].astype(np.float64), data[row, 1].astype(np.float64)
+    if not (np.isfinite(u).all() and np.isfinite(du).all()):
+        raise m.MessageError("not_finite", "NaN or infinity in a window")
+    k = msg.points_per_period
+    point = Orbit(
+        run_id=msg.run_id,
+        period_index=int(arrays["period_index"][row]) + (1 if forecast else 0),
+        drive_frequency_hz=float(arrays["drive_frequency_hz"][row]),
+        what="forecast" if forecast else "window",
+        phase_rad=(2 * np.pi / k * np.arange(k)).tolist(),
+        u_nm=u.tolist(),
+        udot_nm_per_s=du.tolist(),
+    )
+    return _log_time(msg.t_ns), point
+
+
+class Previews:
+    """The views of one instrument's recorded messages, on the live bridge's topics: what
+    a recording shows in Foxglove beside its binary topics (raw, periods, windows, pred),
+    whose frames no viewer decodes; and the mode flags, flat for plotting.
+
+    ``add(key, payload)`` takes a message as recorded (its key and bytes) and returns
+    ``(topic, log time, view)`` of the points it completes; a key of another kind or
+    instrument gives none. Orbits are at most ``orbit_hz`` a second of log time and flags
+    ``flags_hz`` (the other messages are recorded, only not previewed). A message that
+    cannot be shown raises :class:`afm_core.messages.MessageError`.
+    """
+
+    def __init__(
+        self,
+        instrument: str,
+        envelope_hz: float = 1000.0,
+        response_hz: float = 100.0,
+        orbit_hz: float = 10.0,
+        flags_hz: float = 20.0,
+    ) -> None:
+        self.instrument = instrument
+        self.topics = {name: view_topic(instrument, name) for name in VIEWS}
+        self.envelope = Envelope(envelope_hz)
+        self.response = Response(response_hz)
+        self._gates = {
+            name: RateGate(rate, burst=1.0)
+            for name, rate in (
+                (keys.WINDOWS, orbit_hz),
+                (keys.PRED, orbit_hz),
+                (keys.MODES, flags_hz),
+            )
+        }
+
+    def add(self, key: str, payload: bytes | memoryview) -> list[tuple[str, int, View]]:
+        try:
+            instrument, name = keys.name_of(key)
+        except ValueError:
+            return []
+        if instrument != self.instrument or name not in VIEWS:
+            return []
+        d = m.decode(payload)
+        msg, topic = d.msg, self.topics[name]
+        if isinstance(msg, m.RawChunk) and name == keys.RAW:
+            points = self.envelope.add(msg, d.arrays["samples"])
+        elif isinstance(msg, m.PeriodScalars) and name == keys.PERIODS:
+            points = self.response.add(msg, d.arrays)
+        elif isinstance(msg, m.Modes) and name == keys.MODES:
+            points = [mode_flags(msg)] if self._gates[name].take(msg.t_ns / 1e9) else []
+        elif isinstance(msg, m.PeriodWindows | m.Forecast) and name in (keys.WINDOWS, keys.PRED):
+            take = msg.n_windows and self._gates[name].take(msg.t_ns / 1e9)
+            points = [orbit(msg, d.arrays)] if take else []
+        else:
+            raise m.MessageError("unexpected_type", f"{msg.SCHEMA} on {key}")
+        return [(topic, t, v) for t, v in points]
+
+    def flush(self) -> list[tuple[str, int, View]]:
+        """The reducers' open points (at the end of a recording)."""
+        return [(self.topics[keys.RAW], t, v) for t, v in self.envelope.flush()] + [
+            (self.topics[keys.PERIODS], t, v) for t, v in self.response.flush()
+        ]

@@ -9,6 +9,11 @@ A recording is MCAP with one channel per key (topic = the Zenoh key, e.g.
   ``afm.binary-frame`` (ours, not in the MCAP registry), whose data is the frame layout
   in words followed by the header's JSON Schema; message encoding ``afm.binary-frame``.
   ``afm_core.messages.decode`` reads them.
+- Views (``afm_core.foxglove_views``: the deflection envelope, frequency response, mode
+  flags and orbits the live Foxglove bridge shows), written by the recorder beside the
+  binary topics they are made of, on the bridge's own topics (``/afm/sim0/raw/envelope``:
+  "/" first, never a Zenoh key, so ``afm replay`` leaves them): JSON with their JSON
+  Schema, so every recorded stream can be looked at in Foxglove.
 - A payload that is not a message of ours is still recorded, bytes as received, on a
   channel of its key with no schema (schema id 0, encoding ``application/octet-stream``).
 
@@ -71,6 +76,7 @@ from mcap.records import (
 )
 from mcap.stream_reader import StreamReader, breakup_chunk
 
+from afm_core import foxglove_views as views
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.config import UserError, input_file
@@ -110,7 +116,10 @@ _IOV_MAX = 512
 
 
 def schema_for(name: str) -> tuple[str, bytes, str]:
-    """(schema encoding, schema data, message encoding) of a message type."""
+    """(schema encoding, schema data, message encoding) of a message type or a view."""
+    view = views.BY_SCHEMA.get(name)
+    if view is not None:  # the Foxglove bridge's JSON, its schema titled with its name
+        return "jsonschema", json.dumps(view.json_schema(), sort_keys=True).encode(), JSON_ENCODING
     cls = m.BY_SCHEMA[name]
     js = json.dumps(cls.model_json_schema(), sort_keys=True)
     if issubclass(cls, m.BinaryMessage):
@@ -152,7 +161,10 @@ def peek(payload: bytes | bytearray | memoryview) -> Peek | None:
 
 
 def kind_of(topic: str) -> str:
-    """Which chunk stream a topic goes to: ``raw`` (the ADC stream) or ``other``."""
+    """Which chunk stream a topic goes to: ``raw`` (the ADC stream), ``view`` (the views
+    beside the recorded messages) or ``other``."""
+    if views.is_view_topic(topic):
+        return "view"
     try:
         return "raw" if keys.name_of(topic)[1] == keys.RAW else "other"
     except ValueError:
@@ -174,6 +186,7 @@ class ChunkPolicy:
 DEFAULT_POLICIES = {
     "raw": ChunkPolicy("none", 4 << 20, 1.0),
     "other": ChunkPolicy("zstd", 1 << 20, 1.0),
+    "view": ChunkPolicy("zstd", 1 << 20, 1.0),
 }
 
 
@@ -246,6 +259,7 @@ class McapFile:
         self.last_log_ns = 0
         self.messages = 0
         self.flushed_messages = 0
+        self.flushed_by_kind: Counter[str] = Counter()
         self.chunk_count = 0
         self.closed = False
         self.finished = False  # its footer is written
@@ -292,6 +306,10 @@ class McapFile:
     @property
     def pending_messages(self) -> int:
         return sum(c.messages for c in self._chunks.values())
+
+    @property
+    def pending_views(self) -> int:
+        return self._chunks["view"].messages if "view" in self._chunks else 0
 
     # -- low level
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
@@ -410,6 +428,7 @@ class McapFile:
         # (the chunk stays open, its messages pending) and salvage cuts what was written
         self._write([head, *body, index])
         self.flushed_messages += chunk.messages
+        self.flushed_by_kind[kind] += chunk.messages
         self.chunk_count += 1
         self._chunks[kind] = _OpenChunk()
         self._chunk_indexes.append(
@@ -582,10 +601,12 @@ class Recording:
         self.paths: list[Path] = []
         self.abandoned: list[Path] = []
         self._done_messages = 0
+        self._done_views = 0
         self._done_bytes = 0
         self._opened = 0.0
         self._extra_metadata: list[tuple[str, dict[str, str]]] = []
         self._syncs: list[threading.Thread] = []
+        self._view_seq: Counter[str] = Counter()
 
     def _open(self) -> McapFile:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
@@ -612,6 +633,13 @@ class Recording:
         f.write(topic, payload, log_time_ns, info)
         if self._due():
             self.rotate()
+
+    def write_view(self, topic: str, log_time_ns: int, view: views.View) -> None:
+        """Record a view's point (``afm_core.foxglove_views``) as JSON on its topic."""
+        seq = self._view_seq[topic]
+        self._view_seq[topic] += 1
+        info = Peek(view.SCHEMA, seq, log_time_ns, getattr(view, "run_id", ""))
+        self.write(topic, view.model_dump_json().encode(), log_time_ns, info)
 
     def add_metadata(self, name: str, data: dict[str, str], every_file: bool = False) -> None:
         """A metadata record in the current file (and, with ``every_file``, in each later
@@ -645,25 +673,27 @@ class Recording:
             if t is not None:
                 self._syncs.append(t)
             self._done_messages += self.file.flushed_messages
+            self._done_views += self.file.flushed_by_kind["view"]
             self._done_bytes += self.file.flushed_bytes
             self.file = None
 
     def fail(self) -> int:
         """Give the current file up after a write error; returns the messages it still held
-        in open chunks (lost). What reached the file is kept and finished if the disk
-        takes a footer (``McapFile.salvage``): then it stays in ``paths``. A file that
-        holds no message is removed, whether or not it could be finished: on a full disk
-        every retry would otherwise leave one. One that holds messages but no footer is
-        renamed ``*.abandoned.mcap`` and moved from ``paths`` to ``abandoned``: never
-        listed as a good output, and finished by the next recorder started on the
+        in open chunks (lost; views not counted). What reached the file is kept and finished
+        if the disk takes a footer (``McapFile.salvage``): then it stays in ``paths``. A
+        file that holds no message is removed, whether or not it could be finished: on a
+        full disk every retry would otherwise leave one. One that holds messages but no
+        footer is renamed ``*.abandoned.mcap`` and moved from ``paths`` to ``abandoned``:
+        never listed as a good output, and finished by the next recorder started on the
         directory (or ``afm mcap recover``)."""
         f = self.file
         if f is None:
             return 0
         self.file = None
-        lost = f.pending_messages
+        lost = f.pending_messages - f.pending_views  # views are made again, not lost
         finished = f.salvage()
         self._done_messages += f.flushed_messages
+        self._done_views += f.flushed_by_kind["view"]
         if f.flushed_messages == 0:
             self.paths.remove(f.path)
             with contextlib.suppress(OSError):
@@ -699,6 +729,15 @@ class Recording:
     def pending_messages(self) -> int:
         return self.file.pending_messages if self.file else 0
 
+    @property
+    def flushed_views(self) -> int:
+        """Of ``flushed_messages``, the views (``write_view``)."""
+        return self._done_views + (self.file.flushed_by_kind["view"] if self.file else 0)
+
+    @property
+    def pending_views(self) -> int:
+        return self.file.pending_views if self.file else 0
+
 
 # --- reading ----------------------------------------------------------------------------
 
@@ -715,18 +754,24 @@ class Record:
     data: bytes
 
 
-def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator[Record]:
+def read_messages(
+    path: str | Path, topics: list[str] | None = None, with_views: bool = False
+) -> Iterator[Record]:
     """Every message of a finished file in log-time order (``topics``: fnmatch patterns
-    on the topic). A file without a footer raises McapError: ``recover`` it first."""
+    on the topic), without the views written beside them unless ``with_views``. A file
+    without a footer raises McapError: ``recover`` it first."""
     with open(path, "rb") as f:
         reader, summary = _summary(f, path)
         wanted = None
-        if topics:
+        if topics or not with_views:
             wanted = [
                 c.topic
                 for c in summary.channels.values()
-                if any(fnmatch.fnmatchcase(c.topic, p) for p in topics)
+                if (with_views or not views.is_view_topic(c.topic))
+                and (not topics or any(fnmatch.fnmatchcase(c.topic, p) for p in topics))
             ]
+            if not wanted:
+                return
         try:
             for schema, channel, msg in reader.iter_messages(topics=wanted, log_time_order=True):
                 yield Record(
@@ -1118,7 +1163,9 @@ def summarize(path: str | Path) -> dict:
         "start_ns": t_first or 0,
         "end_ns": t_last,
         "duration_s": round(duration, 6),
-        "messages": sum(t["messages"] for t in topics),
+        "messages": sum(t["messages"] for t in topics if not views.is_view_topic(t["topic"])),
+        # the views the recorder wrote beside them (Foxglove topics): not received messages
+        "views": sum(t["messages"] for t in topics if views.is_view_topic(t["topic"])),
         "chunks": s.chunks,
         "chunk_compression": dict(s.chunk_compression),
         "raw_every": raw_every(s.metadata),

@@ -82,7 +82,9 @@ def play(
     Counts ``published`` (put while the key had a subscriber) and ``unmatched`` (put while
     it had none: delivered to nobody). ``links`` gets the session's links once the wait is
     over (for ``Session.drain``)."""
-    patterns = [f"{keys.PREFIX}/*/{t}" for t in topics] if topics else None
+    # the keys of a file, never its views (Foxglove topics, "/" first: made again by
+    # whoever listens)
+    patterns = [f"{keys.PREFIX}/*/{t}" for t in topics] if topics else [f"{keys.PREFIX}/*"]
     pubs = {}
     for topic in mcap_io.topics_of(path, patterns):
         with contextlib.suppress(ValueError):  # not one of ours: counted when met

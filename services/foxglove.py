@@ -237,32 +237,32 @@ class Bridge:
 
         def channel(name: str, schema: dict, source: str, what: str) -> foxglove.Channel:
             meta = {"zenoh_key": keys.key(instrument, source), "view": what}
-            return foxglove.Channel(
-                topic(instrument, name), schema=schema, context=context, metadata=meta
-            )
+            return foxglove.Channel(name, schema=schema, context=context, metadata=meta)
 
         self.channels = {
             "raw": channel(
-                f"{keys.RAW}/envelope",
+                views.view_topic(instrument, keys.RAW),
                 views.DeflectionEnvelope.json_schema(),
                 keys.RAW,
                 f"min/max per {1e3 / settings.envelope_hz:g} ms of sample time, of at most "
                 f"{settings.raw_max_hz:g} chunks/s",
             ),
             "periods": channel(
-                f"{keys.PERIODS}/response",
+                views.view_topic(instrument, keys.PERIODS),
                 views.FrequencyResponse.json_schema(),
                 keys.PERIODS,
                 f"means over one drive frequency, per {1e3 / settings.response_hz:g} ms of "
                 "sample time at most",
             ),
             "modes": channel(
-                f"{keys.MODES}/flags",
+                views.view_topic(instrument, keys.MODES),
                 views.ModeFlagsView.json_schema(),
                 keys.MODES,
                 f"last window of each batch, at most {settings.modes_max_hz:g}/s",
             ),
-            "alerts": channel(keys.ALERTS, json_schema(m.Alert), keys.ALERTS, "as published"),
+            "alerts": channel(
+                topic(instrument, keys.ALERTS), json_schema(m.Alert), keys.ALERTS, "as published"
+            ),
         }
         self.log_channel = LogChannel(
             topic(instrument, "log"),

@@ -51,11 +51,13 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from afm_core import foxglove_views as views
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.transport import Session, TransportConfig
 from replay import mcap_io
 from services._runner import (
+    RejectLog,
     StatusBeat,
     Stopper,
     add_transport_args,
@@ -89,6 +91,14 @@ class RecorderSettings(BaseModel):
     retry_s: Annotated[
         float, Field(description="After a write error, s before the next file is tried", gt=0)
     ] = 5.0
+    views: Annotated[
+        bool,
+        Field(
+            description="Write beside raw, periods, windows, pred and modes the views the "
+            "live Foxglove bridge shows (deflection envelope, frequency response, orbits, "
+            "flags), so that the file shows in Foxglove"
+        ),
+    ] = True
 
     @field_validator("raw")
     @classmethod
@@ -101,6 +111,7 @@ class RecorderSettings(BaseModel):
                 self.compression_raw, int(self.chunk_mb * (1 << 20)), self.max_chunk_s
             ),
             "other": mcap_io.ChunkPolicy(self.compression_json, 1 << 20, self.max_chunk_s),
+            "view": mcap_io.ChunkPolicy(self.compression_json, 1 << 20, self.max_chunk_s),
         }
 
 
@@ -192,6 +203,8 @@ class Recorder:
         self._joins: list[tuple[str, str, int]] = []  # (key, run id, first seq) not yet judged
         self._repair: Repair | None = None
         self._started: set[str] = set()  # runs whose RunStart is recorded
+        self.views = views.Previews(instrument) if settings.views else None
+        self.view_rejects = RejectLog(log, "view")
 
     def learn_from(self, repair: Repair) -> None:
         """Judge each key's join against ``repair.history`` once ``repair.done``."""
@@ -300,6 +313,30 @@ class Recorder:
             return
         if self._retry_at is not None:
             self._resumed()
+        if self.views is not None and info is not None:
+            self._write_views(key, payload)
+
+    def _write_views(self, key: str, payload: bytes) -> None:
+        """The views of a message just recorded (none of its own: it is recorded whatever
+        they make of it; one that cannot be shown is counted ``view_rejected_<reason>``)."""
+        try:
+            points = self.views.add(key, payload)
+        except m.MessageError as exc:
+            self.counters[f"view_rejected_{exc.reason}"] += 1
+            self.view_rejects(exc.reason, f"{key}: {exc}")
+            return
+        except ValueError as exc:  # a view pydantic refuses (a value out of its range)
+            self.counters["view_rejected_unshowable"] += 1
+            self.view_rejects("unshowable", f"{key}: {exc}")
+            return
+        self._write_points(points)
+
+    def _write_points(self, points) -> None:
+        try:
+            for topic, t_ns, view in points:
+                self.recording.write_view(topic, t_ns, view)
+        except OSError as exc:
+            self._write_failed(exc, 0)
 
     def _backing_off(self) -> bool:
         return self._retry_at is not None and self._clock() < self._retry_at
@@ -379,9 +416,11 @@ class Recorder:
         if self._repair is not None:
             c.update(self._repair.counters())
         queued, queued_bytes = self.intake.queued
-        c["written"] = self.recording.flushed_messages
+        views_written = self.recording.flushed_views
+        c["written"] = self.recording.flushed_messages - views_written
+        c["views_written"] = views_written
         c["written_bytes"] = self.recording.flushed_bytes
-        c["pending"] = queued + self.recording.pending_messages
+        c["pending"] = queued + self.recording.pending_messages - self.recording.pending_views
         c["buffer_bytes"] = queued_bytes
         c["files"] = len(self.recording.paths)
         c["files_abandoned"] = len(self.recording.abandoned)
@@ -426,6 +465,8 @@ class Recorder:
             self._retry_at = self._clock()
         while (item := self.intake.get(timeout=0)) is not None:
             self.handle(*item)
+        if self.views is not None and not self._backing_off():
+            self._write_points(self.views.flush())
         try:
             self.recording.close()
         except OSError as exc:
@@ -680,6 +721,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="after a write error (a full disk), seconds before one new file is tried; "
         "messages meanwhile are counted as dropped_write_error (default: %(default)s)",
     )
+    p.add_argument(
+        "--no-views",
+        dest="views",
+        action="store_false",
+        help="do not write the Foxglove views (/afm/<i>/raw/envelope, .../periods/response, "
+        ".../windows/orbit, .../pred/orbit, .../modes/flags) beside the recorded messages",
+    )
     add_transport_args(p)
     return p
 
@@ -697,6 +745,7 @@ def settings_from_args(args: argparse.Namespace) -> RecorderSettings:
         rotate_s=args.rotate_s,
         buffer_mb=args.buffer_mb,
         retry_s=args.retry_s,
+        views=args.views,
     )
 
 

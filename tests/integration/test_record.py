@@ -18,6 +18,7 @@ from afm_core import messages as m
 from afm_core.bench import stream_commands
 from afm_core.transport import Session, TransportConfig
 from replay import mcap_io
+from tests.foxglove_check import foxglove_readable
 from tests.helpers import log_of, poll
 from tests.integration.test_stream import SWEEP, free_endpoint, start, stop
 
@@ -116,7 +117,7 @@ def _same_statuses(recorded: list[bytes], tapped: list[bytes]) -> bool:
 
 
 def test_a_live_run_is_recorded_byte_for_byte(live) -> None:
-    tap, procs, _ = live
+    tap, procs, tmp_path = live
     _run_to_the_end(tap)
     rc = stop(procs["recorder"])
     out, _ = procs["recorder"].communicate()
@@ -143,6 +144,10 @@ def test_a_live_run_is_recorded_byte_for_byte(live) -> None:
     assert final["dropped_buffer_full"] == final["dropped_write_error"] == 0
     assert final["pending"] == 0
     assert all(t["seq_gaps"] == 0 for t in s["topics"])
+    # and the whole file shows in Foxglove: raw, periods and windows through their views
+    shown = foxglove_readable(path, tmp_path)
+    for name in ("raw/envelope", "periods/response", "windows/orbit"):
+        assert shown[f"/afm/sim0/{name}"] > 0, name
     meta = s["metadata"]
     assert meta["modewatch"]["software_version"] and meta["modewatch"]["instrument"] == "sim0"
     (run,) = [v for k, v in meta.items() if k.startswith("run ")]

@@ -4,13 +4,16 @@ a full disk is survived, a killed recorder's files are finished beside recording
 from __future__ import annotations
 
 import errno
+import json
 import logging
 import os
 import threading
 
+import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from afm_core import messages as m
 from replay import mcap_io as io
 from services.recorder import (
     DirectoryInUseError,
@@ -22,6 +25,7 @@ from services.recorder import (
     finish_torn,
     survey,
 )
+from tests.foxglove_check import foxglove_readable
 from tests.unit.test_mcap_io import (
     RAW,
     STATUS,
@@ -279,7 +283,8 @@ def test_a_restarted_recorder_records_while_it_repairs_and_counts_only_the_outag
         return recover(src, dst, *a)
 
     monkeypatch.setattr(io, "recover", held_up)
-    rec = Recorder(RecorderSettings(out=str(tmp_path), chunk_mb=0.01), "sim0", META)
+    settings = RecorderSettings(out=str(tmp_path), chunk_mb=0.01, views=False)
+    rec = Recorder(settings, "sim0", META)
     repair = Repair(torn, recent)
     rec.learn_from(repair)
     repair.start()
@@ -442,3 +447,67 @@ def test_main_listens_before_it_repairs(tmp_path, monkeypatch, capsys) -> None:
     assert repairs[0].done.wait(30) and io.is_finished(old)
     final = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert final["abandoned"] == [] and final["write_errors"] == 0
+
+
+def _forecast_payload(seq: int, k: int = 32, kind=m.Forecast) -> bytes:
+    phase = 2 * np.pi * np.arange(k) / k
+    orbit = np.stack([10 * np.cos(phase), -1e7 * np.sin(phase)]).astype(np.float32)[None]
+    common = dict(instrument="sim0", run_id="r1", seq=seq, t_ns=10**18 + seq * 10**8)
+    arrays = {"period_index": np.array([100 * seq]), "drive_frequency_hz": np.array([166e3])}
+    if kind is m.Forecast:
+        msg = m.Forecast.make(**common, n_windows=1, points_per_period=k, method="m", model="tiny")
+        arrays |= {"source_seq": np.array([seq]), "forecast": orbit}
+    else:
+        msg = m.PeriodWindows.make(
+            **common, source_seq=seq, n_windows=1, points_per_period=k, thin=10, derivative="d"
+        )
+        arrays |= {"start_sample": np.array([1.5e3 * seq]), "windows": orbit}
+    return bytes(m.encode(msg, arrays))
+
+
+def test_views_are_written_beside_the_binary_topics_and_show_in_foxglove(tmp_path) -> None:
+    """A file of raw, windows and pred has, beside them, the views the live bridge shows,
+    on the bridge's topics; Foxglove's own reader and the SDK's declarations agree; the
+    recorder's counts still add up and the views are counted apart."""
+    out = tmp_path / "rec"
+    rec = Recorder(RecorderSettings(out=str(out)), "sim0", META)
+    rec.intake.put("afm/sim0/run/start", run_start_payload("r1"))
+    for i in range(40):
+        rec.intake.put(RAW, raw_payload(i, n=250_000))  # 1 ms of 250 MS/s each
+        rec.intake.put("afm/sim0/windows", _forecast_payload(i, kind=m.PeriodWindows))
+        rec.intake.put("afm/sim0/pred", _forecast_payload(i))
+    rec.drain_and_close()
+    c = rec.counts()
+    assert c["received"] == 121 == accounted(c) and c["written"] == 121
+    (path,) = rec.recording.paths
+    s = io.summarize(path)
+    assert s["messages"] == 121 and s["views"] == c["views_written"] > 0
+    counts = foxglove_readable(path, tmp_path)
+    assert counts["/afm/sim0/raw/envelope"] == 40  # one point per 1 ms chunk
+    # orbits at most 10 a second of log time: 40 messages 0.1 s apart, all of them
+    assert counts["/afm/sim0/windows/orbit"] == counts["/afm/sim0/pred/orbit"] == 40
+    (first,) = [r for r in io.read_messages(path, ["/afm/sim0/pred/orbit"], with_views=True)][:1]
+    orbit = json.loads(first.data)
+    assert orbit["what"] == "forecast" and orbit["period_index"] == 1  # of window 0 + 1
+    assert len(orbit["u_nm"]) == 32 and max(orbit["u_nm"]) == pytest.approx(10)
+    # the views are not messages of the instrument: replay and analysis never see them
+    assert not any(r.topic.startswith("/") for r in io.read_messages(path))
+
+
+def test_a_message_that_cannot_be_viewed_is_recorded_and_counted(tmp_path) -> None:
+    rec = Recorder(RecorderSettings(out=str(tmp_path)), "sim0", META)
+    bad = _forecast_payload(0, k=2048)  # more points than a view takes
+    rec.intake.put("afm/sim0/pred", bad)
+    rec.drain_and_close()
+    c = rec.counts()
+    assert c["written"] == 1 and c["view_rejected_too_many_points"] == 1
+    (path,) = rec.recording.paths
+    assert [r.data for r in io.read_messages(path)] == [bad]
+
+
+def test_no_views_when_asked(tmp_path) -> None:
+    rec = Recorder(RecorderSettings(out=str(tmp_path), views=False), "sim0", META)
+    rec.intake.put(RAW, raw_payload(0, n=250_000))
+    rec.drain_and_close()
+    (path,) = rec.recording.paths
+    assert io.summarize(path)["views"] == 0
