@@ -603,6 +603,8 @@ class InferenceNode:
                 t = d.update({s: float(v[i]) for s, v in batch.probs[mode].items()}, w)
                 if t:
                     transitions.append(t)
+                if d.active:  # over windows_analysed: the share of the time it was on
+                    self.counters[f"windows_mode{mode}_active"] += 1
             self._last_done = w
         first = wins[0]
         modes = m.Modes.make(

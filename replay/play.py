@@ -63,6 +63,28 @@ def replay_key(topic: str, instrument: str | None) -> str:
     return keys.key(instrument or f"{orig}-replay", name)
 
 
+def replay_target(path: str, instrument: str | None) -> str:
+    """The instrument ``path`` is replayed as."""
+    for topic in mcap_io.topics_of(path, [f"{keys.PREFIX}/*"]):
+        with contextlib.suppress(ValueError):
+            return keys.name_of(replay_key(topic, instrument))[0]
+    return instrument or "?"
+
+
+def nobody_listens(instrument: str, connected: bool) -> str:
+    """What to do when no subscriber takes the replay, in one line."""
+    consumers = (
+        f"start a consumer of instrument {instrument} first, e.g. 'afm foxglove -i "
+        f"{instrument}', 'afm alerts -i {instrument}' or 'afm record -i {instrument}'"
+    )
+    if connected:
+        return f"no subscriber to afm/{instrument}/** on this network: {consumers}"
+    return (
+        "nothing on this network to replay to (no peer reached): start 'afm up' or "
+        f"'afm router' first (or pass -e ENDPOINT), then {consumers}"
+    )
+
+
 def play(
     path: str,
     session: Session,
@@ -97,8 +119,12 @@ def play(
         sleep(0.01)
     counts: Counter[str] = Counter()
     counts["unmatched_keys_at_start"] = sum(not p.matched for p in pubs.values())
+    peers = session.links()
+    counts["peers_at_start"] = len(peers)
     if links is not None:
-        links.update(session.links())
+        links.update(peers)
+    if pubs and counts["unmatched_keys_at_start"] == len(pubs):
+        log.warning("%s", nobody_listens(keys.name_of(next(iter(pubs)))[0], bool(peers)))
     while True:
         t0_wall, t0_log = clock(), None
         for rec in mcap_io.read_messages(path, patterns):
@@ -241,6 +267,12 @@ def main(
         "peers_lost": drain.peers_lost if drain else None,
         "seconds": round(time.perf_counter() - t, 3),
     }
+    if counts["unmatched"] and not counts["published"]:
+        # a replay nobody received: say so, and what to do, as the last line
+        print(json.dumps(summary), flush=True)
+        hint = nobody_listens(replay_target(path, instrument), counts["peers_at_start"] > 0)
+        print(f"afm replay: error: {hint}", file=sys.stderr)
+        return 1
     if counts["unmatched"]:
         log.warning("%d messages found no subscriber (unmatched)", counts["unmatched"])
     if drain and drain.unread_bytes:

@@ -502,8 +502,13 @@ def claim_directory(out: Path) -> int:
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
+        holder = os.read(fd, 32).decode(errors="replace").strip()
         os.close(fd)
-        msg = f"another recorder is writing {out} ({LOCK_NAME} is held)"
+        who = f" (pid {holder})" if holder.isdigit() else ""
+        msg = (
+            f"another recorder{who} is writing {out} ({LOCK_NAME} is held): stop it, or "
+            "record to another directory (--out)"
+        )
         raise DirectoryInUseError(msg) from None
     os.ftruncate(fd, 0)
     os.write(fd, f"{os.getpid()}\n".encode())

@@ -298,11 +298,7 @@ class StatusLine:
             c, g = i.counters, i.gauges
             analysed = c.get("windows_analysed", 0) / max(c.get("windows_in", 0), 1)
             parts.append(f"anl {100 * analysed:.0f}% p99 {g.get('latency_p99_ms', 0):.0f}ms")
-            parts.append(
-                " ".join(
-                    f"m{mode} {'ON' if g.get(f'mode{mode}_active') else 'off'}" for mode in (2, 3)
-                )
-            )
+            parts.append(" ".join(_mode_state(i, mode) for mode in (2, 3)))
         if r is not None:  # a recorder that cannot write must not look healthy
             c = r.counters
             dropped = c.get("dropped_buffer_full", 0) + c.get("dropped_write_error", 0)
@@ -358,6 +354,17 @@ class StatusLine:
         with self.lock:
             latest = dict(self.latest)
         return json.dumps({name: json.loads(st.model_dump_json()) for name, st in latest.items()})
+
+
+def _mode_state(inference: m.Status, mode: int) -> str:
+    """A mode as the line shows it: the share of the last second's analysed windows it
+    was on (a sweep turns it on and off many times a second: its state at the instant of
+    a beat flickered), or, with nothing analysed, its state now."""
+    analysed = inference.rates.get("windows_analysed", 0.0)
+    if analysed > 0:
+        share = inference.rates.get(f"windows_mode{mode}_active", 0.0) / analysed
+        return f"m{mode} {min(100.0, 100 * share):.0f}%"
+    return f"m{mode} {'ON' if inference.gauges.get(f'mode{mode}_active') else 'off'}"
 
 
 def _share(part: float, whole: float) -> str:

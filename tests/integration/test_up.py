@@ -27,7 +27,7 @@ def _port() -> str:
 
 def test_up_runs_the_pipeline_and_stops_cleanly() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "afm_core.cli", "up", "--port", _port(), "--duration", "20"],
+        [sys.executable, "-m", "services.cli", "up", "--port", _port(), "--duration", "20"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -43,14 +43,14 @@ def test_up_runs_the_pipeline_and_stops_cleanly() -> None:
     # transport a chunk whose receiver is descheduled for over ~100 ms is invalidated by
     # the sender's watchdog and dropped (eclipse-zenoh/zenoh#2628)
     assert len(last) <= 100 and "rejected" not in last and "restarts" not in last, last
-    assert re.search(r"win \d+/s lost [\d.]+%  anl \d+% p99 \d+ms  m2 (ON|off) m3", last), last
+    assert re.search(r"win \d+/s lost [\d.]+%  anl \d+% p99 \d+ms  m2 (ON|off|\d+%) m3", last), last
     assert "afm up: stopped in" in out.stderr, out.stderr
 
 
 def test_a_killed_service_is_restarted_and_counted() -> None:
     port = _port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "afm_core.cli", "up", "--port", port, "--duration", "20"],
+        [sys.executable, "-m", "services.cli", "up", "--port", port, "--duration", "20"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -98,7 +98,7 @@ def test_up_exits_1_when_a_child_refuses_its_configuration() -> None:
         [
             sys.executable,
             "-m",
-            "afm_core.cli",
+            "services.cli",
             "up",
             "--port",
             _port(),
@@ -150,7 +150,7 @@ def test_a_killed_up_takes_its_children_with_it(tmp_path) -> None:
     port = int(_port())
     out = open(tmp_path / "up.out", "w+")  # noqa: SIM115 (files: a pipe could fill and block)
     err = open(tmp_path / "up.err", "w+")  # noqa: SIM115
-    cmd = [sys.executable, "-m", "afm_core.cli", "up", "--port", str(port)]
+    cmd = [sys.executable, "-m", "services.cli", "up", "--port", str(port)]
     proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True)
     kids: dict[int, str] = {}
     try:
@@ -194,7 +194,7 @@ def test_up_refuses_a_port_in_use_in_one_line() -> None:
         port = held.getsockname()[1]
         t0 = time.monotonic()
         out = subprocess.run(
-            [sys.executable, "-m", "afm_core.cli", "up", "--port", str(port), "--duration", "5"],
+            [sys.executable, "-m", "services.cli", "up", "--port", str(port), "--duration", "5"],
             capture_output=True,
             text=True,
             timeout=120,
@@ -258,6 +258,7 @@ BUSY = {
     ),
     "inference": dict(
         counters={"windows_in": 10**6, "windows_analysed": 120_000},
+        rates={"windows_analysed": 200.0, "windows_mode2_active": 68.0},
         gauges={"latency_p99_ms": 1205.0, "mode2_active": 1.0, "mode3_active": 0.0},
     ),
 }
@@ -310,11 +311,15 @@ def test_status_line_fits_100_columns_and_says_what_a_person_needs() -> None:
     text = line.line(kids)
     assert text == (
         "177.60kHz 242/250MS/s ovr 0.1%  win 1660/s lost 1.2%  anl 12% p99 1205ms  "
-        "m2 ON m3 off  rec 24MB/s dropped 12  rejected 80  restarts 2"
+        "m2 34% m3 0%  rec 24MB/s dropped 12  rejected 80  restarts 2"
     ), text
     import json
 
     assert json.loads(line.as_json())["inference"]["counters"]["windows_analysed"] == 120_000
+    # with nothing analysed in the last second: the debounced state now
+    idle = {**BUSY["inference"], "rates": {}}
+    line.on_status("afm/sim0/status/inference", _status("inference", **idle))
+    assert "m2 ON m3 off" in line.line(kids)
 
 
 def test_status_line_shows_a_recorder_that_cannot_write() -> None:

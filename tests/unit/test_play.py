@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from replay import mcap_io as io
@@ -39,6 +41,9 @@ class FakeSession:
                 session.puts.append((session.clock(), key, payload))
 
         return Pub()
+
+    def links(self) -> dict[str, str]:
+        return {"peer": "tcp/127.0.0.1:1"}
 
 
 @pytest.fixture
@@ -121,3 +126,23 @@ def test_replay_key_rewrites_only_the_instrument() -> None:
     assert replay_key("afm/sim0/raw", "bench2") == "afm/bench2/raw"
     with pytest.raises(ValueError):
         replay_key("other/thing", None)
+
+
+def test_a_replay_nobody_takes_says_what_to_start(tmp_path, capsys) -> None:
+    """Nothing listens where the replay connects: exit 1, the summary, then one line
+    naming what to start and the instrument to give it."""
+    from afm_core.transport import TransportConfig, free_endpoint
+    from replay.play import main
+
+    path = tmp_path / "r.mcap"
+    f = io.McapFile(path)
+    f.write(RAW, raw_payload(0, 256), 1_000_000_000)
+    f.close()
+    transport = TransportConfig(
+        connect=[free_endpoint()], listen=["tcp/127.0.0.1:0"], shm_pool_mib=0
+    )
+    assert main(str(path), transport, rate=0, wait_s=0.2, drain_s=0.2) == 1
+    out, err = capsys.readouterr()
+    assert json.loads(out.strip().splitlines()[-1])["unmatched"] == 1
+    (line,) = [x for x in err.splitlines() if x.startswith("afm replay: error:")]
+    assert "start 'afm up' or 'afm router' first" in line and "-i sim0-replay" in line

@@ -219,7 +219,7 @@ def test_one_recorder_a_directory_and_a_dead_ones_torn_file_is_finished(tmp_path
     """The lock refuses a second recorder; finish_torn rewrites a file with no footer in
     place, keeping every complete record; survey finds only unfinished files."""
     fd = claim_directory(tmp_path)
-    with pytest.raises(DirectoryInUseError):
+    with pytest.raises(DirectoryInUseError, match=f"another recorder \\(pid {os.getpid()}\\)"):
         claim_directory(tmp_path)
     os.close(fd)  # what the kernel does when a recorder dies
     os.close(claim_directory(tmp_path))
