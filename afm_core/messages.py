@@ -42,6 +42,22 @@ _HEAD = struct.Struct("<4sI")
 _SUM = struct.Struct("<Q")
 MAX_HEADER = 64 * 1024
 
+#: the binary frame in words (what a recording's schema of a binary topic says)
+FRAME_LAYOUT = """\
+afm.binary-frame: one ModeWatch message, bytes as published (afm_core/messages.py).
+
+offset 0   4 bytes   magic b"AFMB"
+offset 4   uint32 LE H, the length of the header
+offset 8   H bytes   header: the message model as UTF-8 JSON (JSON Schema below), with an
+                     "arrays" list of {name, dtype, shape, offset, nbytes}
+...        zero padding to a multiple of 8
+data       the arrays, little-endian, C order, each at data + offset (8-aligned),
+           each padded with zeros to a multiple of 8
+end - 8    uint64 LE checksum: XXH3-64 (seed 0) of every byte before it
+
+Decode: numpy.frombuffer(payload, dtype, count=nbytes // itemsize, offset=data + offset).
+"""
+
 
 class MessageError(ValueError):
     """A payload that is not a valid message; ``reason`` is a short counter name."""
@@ -622,13 +638,28 @@ def decode(payload: bytes | bytearray, expect: type[Message] | None = None) -> D
     return _checked(d, expect)
 
 
+def raw_header(payload: bytes | bytearray | memoryview) -> bytes | bytearray | memoryview:
+    """A payload's header as JSON text, unparsed: a JSON message whole, a binary frame's
+    header block (its lengths checked, nothing else). The one place a frame's header is
+    found: ``decode`` and the recorder's cheap look (``replay.mcap_io.peek``) both ask
+    it. MessageError ``bad_magic`` or ``truncated`` where there is none."""
+    if payload[:4] == MAGIC:
+        if len(payload) < _HEAD.size + _SUM.size:
+            raise MessageError("truncated", f"{len(payload)} bytes")
+        _, hlen = _HEAD.unpack_from(payload, 0)
+        if hlen > MAX_HEADER or _HEAD.size + hlen > len(payload):
+            raise MessageError(
+                "truncated", f"header of {hlen} bytes in a {len(payload)}-byte frame"
+            )
+        return payload[_HEAD.size : _HEAD.size + hlen]
+    if payload[:1] == b"{":
+        return payload
+    raise MessageError("bad_magic", "neither a binary frame nor JSON")
+
+
 def _decode_frame(payload: bytes | bytearray) -> Decoded:
-    if len(payload) < _HEAD.size + _SUM.size:
-        raise MessageError("truncated", f"{len(payload)} bytes")
-    _, hlen = _HEAD.unpack_from(payload, 0)
-    if hlen > MAX_HEADER or _HEAD.size + hlen > len(payload):
-        raise MessageError("truncated", f"header of {hlen} bytes in a {len(payload)}-byte frame")
-    raw = payload[_HEAD.size : _HEAD.size + hlen]
+    raw = raw_header(payload)
+    hlen = len(raw)
     cls, _ = _schema_of(raw)
     if not issubclass(cls, BinaryMessage):
         raise MessageError("bad_header", f"{cls.SCHEMA} is not a binary message")

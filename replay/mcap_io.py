@@ -90,25 +90,9 @@ JSON_ENCODING = "json"
 OPAQUE_ENCODING = "application/octet-stream"
 PROFILE = ""  # no MCAP well-known profile fits; the encodings above say what is inside
 
-FRAME_LAYOUT = """\
-afm.binary-frame: one ModeWatch message, bytes as published (afm_core/messages.py).
-
-offset 0   4 bytes   magic b"AFMB"
-offset 4   uint32 LE H, the length of the header
-offset 8   H bytes   header: the message model as UTF-8 JSON (JSON Schema below), with an
-                     "arrays" list of {name, dtype, shape, offset, nbytes}
-...        zero padding to a multiple of 8
-data       the arrays, little-endian, C order, each at data + offset (8-aligned),
-           each padded with zeros to a multiple of 8
-end - 8    uint64 LE checksum: XXH3-64 (seed 0) of every byte before it
-
-Decode: numpy.frombuffer(payload, dtype, count=nbytes // itemsize, offset=data + offset).
-"""
-
 _MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
 _MSG_FIXED = 2 + 4 + 8 + 8
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
-_FRAME_HEAD = struct.Struct("<4sI")
 _IOV_MAX = 512
 
 
@@ -123,7 +107,7 @@ def schema_for(name: str) -> tuple[str, bytes, str]:
     cls = m.BY_SCHEMA[name]
     js = json.dumps(cls.model_json_schema(), sort_keys=True)
     if issubclass(cls, m.BinaryMessage):
-        text = f"{FRAME_LAYOUT}\nHeader JSON Schema ({name} v{cls.VERSION}):\n{js}\n"
+        text = f"{m.FRAME_LAYOUT}\nHeader JSON Schema ({name} v{cls.VERSION}):\n{js}\n"
         return FRAME_ENCODING, text.encode(), FRAME_ENCODING
     return "jsonschema", js.encode(), JSON_ENCODING
 
@@ -142,13 +126,7 @@ def peek(payload: bytes | bytearray | memoryview) -> Peek | None:
     """The header fields of a message of ours, without validating it (None if it is not
     one). A few microseconds: no pydantic, no arrays."""
     try:
-        if payload[:4] == m.MAGIC:
-            _, hlen = _FRAME_HEAD.unpack_from(payload, 0)
-            obj = json.loads(bytes(payload[8 : 8 + hlen]))
-        elif payload[:1] == b"{":
-            obj = json.loads(bytes(payload))
-        else:
-            return None
+        obj = json.loads(bytes(m.raw_header(payload)))
         name = obj["schema_name"]
         if name not in m.BY_SCHEMA:
             return None
@@ -157,7 +135,7 @@ def peek(payload: bytes | bytearray | memoryview) -> Peek | None:
             return None
         return Peek(name, int(obj["seq"]), t_ns, str(obj.get("run_id", "")))
     except (ValueError, KeyError, TypeError, OverflowError, RecursionError, struct.error):
-        return None
+        return None  # MessageError is a ValueError
 
 
 def kind_of(topic: str) -> str:
