@@ -372,7 +372,7 @@ def test_a_write_error_mid_record_leaves_a_file_salvage_can_finish(tmp_path, mon
         f.write(topic, payload, t)
     f.flush()
     whole, flushed = f.pos, f.flushed_messages
-    monkeypatch.setattr(io.os, "writev", _disk_full)
+    monkeypatch.setattr(io.writer.os, "writev", _disk_full)
     with pytest.raises(OSError, match="No space"):
         for i in range(40, 80):
             f.write(RAW, raw_payload(i), 20_000 + i)
@@ -398,7 +398,7 @@ def test_a_file_the_disk_refuses_a_footer_ends_at_its_last_whole_record(
     f.flush()
     whole, flushed = f.pos, f.flushed_messages
     f.write(RAW, raw_payload(99), 30_000)  # into an open chunk
-    monkeypatch.setattr(io.os, "writev", _disk_full)
+    monkeypatch.setattr(io.writer.os, "writev", _disk_full)
     with pytest.raises(OSError):
         f.flush()
     assert not f.salvage()  # no footer fits
@@ -408,7 +408,7 @@ def test_a_file_the_disk_refuses_a_footer_ends_at_its_last_whole_record(
 
 
 def test_a_file_whose_header_cannot_be_written_is_not_left_behind(tmp_path, monkeypatch) -> None:
-    monkeypatch.setattr(io.os, "writev", _disk_full)
+    monkeypatch.setattr(io.writer.os, "writev", _disk_full)
     with pytest.raises(OSError, match="No space"):
         io.McapFile(tmp_path / "a.mcap")
     monkeypatch.undo()

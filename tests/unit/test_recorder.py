@@ -95,7 +95,7 @@ class Disk:
     def __init__(self, monkeypatch) -> None:
         self.full = self.nearly = False
         self._real = os.writev
-        monkeypatch.setattr(io.os, "writev", self)
+        monkeypatch.setattr(io.writer.os, "writev", self)
 
     def __call__(self, fd, pieces) -> int:
         if self.full or (self.nearly and sum(map(len, pieces)) > 16384):
@@ -121,7 +121,7 @@ def file_attempts(monkeypatch, clock: Clock) -> list[float]:
             attempts.append(clock())
             super().__init__(*a, **kw)
 
-    monkeypatch.setattr(io, "McapFile", Counted)
+    monkeypatch.setattr(io.writer, "McapFile", Counted)
     return attempts
 
 
