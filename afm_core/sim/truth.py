@@ -36,11 +36,15 @@ class ModeRule(BaseModel):
         )
 
 
-def _span(omega: np.ndarray, mask: np.ndarray) -> list[float] | None:
-    if not mask.any():
-        return None
-    w = omega[mask]
-    return [float(w.min()), float(w.max())]
+def _spans(omega: np.ndarray, mask: np.ndarray) -> list[list[float]]:
+    """The runs of consecutive steps where ``mask`` holds, each [lowest, highest] Omega,
+    in sweep order: two disjoint regions are two spans, never one that joins them."""
+    out = []
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], mask.astype(np.int8), [0]))))
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        w = omega[a:b]
+        out.append([float(w.min()), float(w.max())])
+    return out
 
 
 def sweep_summary(r: SweepResult, rule: ModeRule | None = None) -> dict:
@@ -54,13 +58,13 @@ def sweep_summary(r: SweepResult, rule: ModeRule | None = None) -> dict:
         if not sel.any():
             continue
         w = r.omega[sel]
-        info: dict = {"tapping": _span(w, contact[sel])}
+        info: dict = {"tapping": _spans(w, contact[sel])}
         for mode in (2, 3):
             ratio = r.ratio(mode)[sel]
             i = int(np.argmax(ratio))
             info[f"peak_ratio_q{mode}"] = float(ratio[i])
             info[f"peak_ratio_q{mode}_omega"] = float(w[i])
-            info[f"mode{mode}_active"] = _span(w, active[sel, mode - 2])
+            info[f"mode{mode}_active"] = _spans(w, active[sel, mode - 2])
         info["unresolved_steps"] = int(np.sum(r.period[sel] == 0))
         info["period_k_steps"] = int(np.sum(r.period[sel] > 1))
         out[name] = info
@@ -70,5 +74,5 @@ def sweep_summary(r: SweepResult, rule: ModeRule | None = None) -> dict:
         if wf.shape == wb.shape and np.allclose(wf, wb):
             af, ab = r.amplitude[fwd], r.amplitude[bwd][::-1]
             differ = np.abs(af - ab) > 0.05 * max(af.max(), ab.max())
-            out["hysteresis"] = _span(wf, differ)
+            out["hysteresis"] = _spans(wf, differ)
     return out

@@ -41,8 +41,15 @@ def test_forward_and_backward_differ_over_a_range(d1_sweep) -> None:
     assert w.size > 20
     assert w.max() - w.min() > 0.04
     summary = sweep_summary(d1_sweep)
-    lo, hi = summary["hysteresis"]
-    assert lo < 1.01 and hi > 1.05
+    spans = summary["hysteresis"]
+    assert any(lo < 1.01 and hi > 1.05 for lo, hi in spans), spans
+    # each span is a run of steps that all differ (the summary's 5 % of the largest
+    # amplitude): none joins two disjoint regions
+    af, ab = d1_sweep.amplitude[f], d1_sweep.amplitude[b]
+    differs = np.abs(af - ab) > 0.05 * max(af.max(), ab.max())
+    wf = d1_sweep.omega[f]
+    for lo, hi in spans:
+        assert differs[(wf >= lo) & (wf <= hi)].all(), (lo, hi)
 
 
 def test_mode2_activates_on_the_saturated_branch(d1_sweep, d1_free_air) -> None:
