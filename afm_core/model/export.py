@@ -8,8 +8,10 @@ here, by message and category. A ``torch.export`` artifact (ExportedProgram, sav
 inference service moves off TorchScript.
 
 The archive needs no Python model class to load: ``torch.jit.load(path)`` alone gives a
-module with ``forward(x, state)`` and ``rollout(x, periods)``, the same signatures as
-:class:`afm_core.model.qrnn.QRNN`, and ints ``input_size``, ``points``, ``horizon``.
+module with ``forward(x, state)``, the signature of :class:`afm_core.model.qrnn.QRNN`,
+and ints ``input_size``, ``points``, ``horizon``. The whole next period is forecast by
+the predictor (``afm_core.model.predictor``), which knows the manifest's target (the
+shipped model predicts the change from the last period, not the deflection itself).
 """
 
 from __future__ import annotations
@@ -40,11 +42,7 @@ def _jit_deprecation_silenced() -> Iterator[None]:
 
 
 class _Artifact(nn.Module):
-    """The scripted interface: forward and rollout of a QRNN.
-
-    A wrapper so that ``rollout`` is compiled too (it needs ``torch.jit.export``, which
-    would otherwise have to appear in qrnn.py).
-    """
+    """The scripted interface of a QRNN: its forward and its sizes."""
 
     def __init__(self, model: QRNN):
         super().__init__()
@@ -58,13 +56,9 @@ class _Artifact(nn.Module):
     ) -> tuple[Tensor, list[Tensor], list[Tensor]]:
         return self.model(x, state)
 
-    @torch.jit.export
-    def rollout(self, x: Tensor, periods: int) -> Tensor:
-        return self.model.rollout(x, periods)
-
 
 def script(model: QRNN) -> torch.jit.ScriptModule:
-    """TorchScript of ``model`` (forward and rollout); the model itself is not modified."""
+    """TorchScript of ``model``; the model itself is not modified."""
     with _jit_deprecation_silenced():
         return torch.jit.script(_Artifact(model))
 

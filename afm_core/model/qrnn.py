@@ -301,23 +301,3 @@ class QRNN(nn.Module):
             new_state.append(conv_out.transpose(0, 1))
         y = self.head(h[h.shape[0] - 1])
         return y.view(batch, self.horizon, self.input_size), cells, new_state
-
-    def rollout(self, x: Tensor, periods: int) -> Tensor:
-        """The paper's rolling forecast of ``periods`` periods after the window x (B, N, n).
-
-        Predict the next horizon (N // 3) steps from the window, then slide the window:
-        its last N - horizon steps plus the prediction give the next horizon, and so on,
-        ceil(periods N / horizon) times (3 a period by default). Each window starts a
-        fresh stream, as in the paper. Returns (B, periods N, n).
-        """
-        n_out = periods * self.points
-        steps = (n_out + self.horizon - 1) // self.horizon
-        if steps <= 0:
-            return x.new_zeros(x.shape[0], 0, x.shape[2])
-        window = x
-        preds: list[Tensor] = []
-        for _ in range(steps):
-            y = self.forward(window, None)[0]
-            preds.append(y)
-            window = torch.cat([window[:, self.horizon :], y], dim=1)
-        return torch.cat(preds, dim=1)[:, :n_out]

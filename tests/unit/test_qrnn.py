@@ -141,19 +141,6 @@ def test_shapes_of_forecast_cells_and_state() -> None:
     assert all(s.untyped_storage().nbytes() == s.numel() * s.element_size() for s in state)
 
 
-def test_rollout_is_the_papers_rolling_forecast() -> None:
-    model = _model()
-    x = torch.randn(3, 30, 2)
-    with torch.no_grad():
-        out = model.rollout(x, periods=2)
-        assert out.shape == (3, 60, 2)  # 2 periods = 6 steps of N / 3
-        y1 = model(x)[0]
-        y2 = model(torch.cat([x[:, 10:], y1], 1))[0]  # last 2N/3 of input + prediction
-    torch.testing.assert_close(out[:, :10], y1)
-    torch.testing.assert_close(out[:, 10:20], y2)
-    assert model.rollout(x, periods=0).shape == (3, 0, 2)
-
-
 def test_config_round_trip() -> None:
     cfg = QRNNConfig(hidden=352, points=1500)
     assert cfg.horizon == 500
@@ -175,9 +162,8 @@ m = torch.jit.load(sys.argv[1])
 x = torch.load(sys.argv[2])
 with torch.no_grad():
     y, cells, state = m(x, None)
-    roll = m.rollout(x, 1)
 assert not any(k.startswith("afm_core") for k in sys.modules), "project imported"
-torch.save({"y": y, "cells": cells, "state": state, "roll": roll,
+torch.save({"y": y, "cells": cells, "state": state,
             "points": m.points, "horizon": m.horizon}, sys.argv[3])
 """
 
@@ -216,10 +202,8 @@ def test_torchscript_artifact_loads_without_the_project(tmp_path) -> None:
     out = torch.load(tmp_path / "out.pt")
     with torch.no_grad():
         y, cells, state = model(x)
-        roll = model.rollout(x, 1)
     assert (out["points"], out["horizon"]) == (30, 10)
     torch.testing.assert_close(out["y"], y, atol=1e-6, rtol=0)
-    torch.testing.assert_close(out["roll"], roll, atol=1e-6, rtol=0)
     for a, b in zip(out["cells"] + out["state"], cells + state, strict=True):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
     # the in-process load agrees too
