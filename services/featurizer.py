@@ -23,6 +23,7 @@ from services._runner import (
     add_transport_args,
     service_cli,
 )
+from services._settings import add_settings, settings_of
 
 log = logging.getLogger("afm.featurizer")
 SERVICE = "featurizer"
@@ -80,29 +81,23 @@ def main(config: FeaturizerConfig, instrument: str, transport: TransportConfig) 
         return serve(node, session, instrument, stopper)
 
 
+#: flags whose field name reads badly on a command line
+FLAGS = {"points_per_period": "--points", "n_bins": "--bins"}
+
+
+def own_defaults() -> dict[str, int]:
+    """The service's defaults over the model's: the points the shipped model reads."""
+    return {"points_per_period": default_points()}
+
+
 def build_parser() -> argparse.ArgumentParser:
-    d = FeaturizerConfig()
     p = argparse.ArgumentParser(
         prog="afm featurizer",
         description="Ring-buffer featurizer: cuts the raw stream into oscillation periods at "
         "drive phase 0 (hysteresis zero crossings when chunks carry no phase), publishes "
         "every period's scalars and every k-th period's u and u-dot window.",
     )
-    p.add_argument(
-        "--points",
-        type=int,
-        default=default_points(),
-        help="points per window (default: the shipped model's, %(default)s)",
-    )
-    p.add_argument(
-        "--thin",
-        type=int,
-        default=d.thin,
-        help="one window every THIN periods (default: %(default)s, ~1660 windows/s)",
-    )
-    p.add_argument(
-        "--bins", type=int, default=d.n_bins, help="phase bins for scalars (default: %(default)s)"
-    )
+    add_settings(p, FeaturizerConfig, SERVICE, flags=FLAGS, defaults=own_defaults())
     add_transport_args(p)
     return p
 
@@ -112,7 +107,7 @@ def cli(argv: list[str] | None = None) -> int:
         "featurizer",
         build_parser(),
         argv,
-        lambda a: FeaturizerConfig(points_per_period=a.points, thin=a.thin, n_bins=a.bins),
+        lambda a: settings_of(a, FeaturizerConfig, SERVICE, defaults=own_defaults()),
         lambda a, config, transport: main(config, a.instrument, transport),
     )
 

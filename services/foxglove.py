@@ -52,6 +52,7 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.transport import Session, TransportConfig, port_holder
 from services._runner import RejectLog, StatusBeat, Stopper, add_transport_args, service_cli
+from services._settings import add_settings, settings_of
 from services.alerts import alert_line
 
 log = logging.getLogger("afm.foxglove")
@@ -563,7 +564,6 @@ def main(settings: BridgeSettings, instrument: str, transport: TransportConfig) 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    d = BridgeSettings()
     p = argparse.ArgumentParser(
         prog="afm foxglove",
         description="Show the live instrument in Foxglove: a Foxglove WebSocket server with "
@@ -571,39 +571,7 @@ def build_parser() -> argparse.ArgumentParser:
         "flags, alerts and every service's status. Open it in Foxglove: Open connection -> "
         "Foxglove WebSocket -> ws://localhost:PORT.",
     )
-    p.add_argument("--host", default=d.host, help="address to serve on (default: %(default)s)")
-    p.add_argument("--port", type=int, default=d.port, help="WebSocket port (default: %(default)s)")
-    p.add_argument(
-        "--envelope-hz",
-        type=float,
-        default=d.envelope_hz,
-        help="deflection min/max buckets per second of sample time (default: %(default)s)",
-    )
-    p.add_argument(
-        "--raw-max-hz",
-        type=float,
-        default=d.raw_max_hz,
-        help="raw chunks decoded per second at most; the rest are thinned (default: %(default)s)",
-    )
-    p.add_argument(
-        "--response-hz",
-        type=float,
-        default=d.response_hz,
-        help="frequency-response points per second of sample time, and one per drive "
-        "frequency at least (default: %(default)s)",
-    )
-    p.add_argument(
-        "--periods-max-hz",
-        type=float,
-        default=d.periods_max_hz,
-        help="periods messages decoded per second at most (default: %(default)s)",
-    )
-    p.add_argument(
-        "--modes-max-hz",
-        type=float,
-        default=d.modes_max_hz,
-        help="modes messages shown per second at most (default: %(default)s)",
-    )
+    add_settings(p, BridgeSettings, SERVICE)
     p.add_argument(
         "--write-layout",
         metavar="FILE.json",
@@ -612,18 +580,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_transport_args(p)
     return p
-
-
-def settings_from_args(args: argparse.Namespace) -> BridgeSettings:
-    return BridgeSettings(
-        host=args.host,
-        port=args.port,
-        envelope_hz=args.envelope_hz,
-        raw_max_hz=args.raw_max_hz,
-        response_hz=args.response_hz,
-        periods_max_hz=args.periods_max_hz,
-        modes_max_hz=args.modes_max_hz,
-    )
 
 
 def run(args: argparse.Namespace, settings: BridgeSettings, transport: TransportConfig) -> int:
@@ -636,7 +592,9 @@ def run(args: argparse.Namespace, settings: BridgeSettings, transport: Transport
 
 
 def cli(argv: list[str] | None = None) -> int:
-    return service_cli(SERVICE, build_parser(), argv, settings_from_args, run)
+    return service_cli(
+        SERVICE, build_parser(), argv, lambda a: settings_of(a, BridgeSettings, SERVICE), run
+    )
 
 
 if __name__ == "__main__":

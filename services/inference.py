@@ -17,7 +17,7 @@ import torch
 
 from afm_core import keys
 from afm_core import messages as m
-from afm_core.inference import DebounceConfig, InferenceConfig, InferenceNode
+from afm_core.inference import InferenceConfig, InferenceNode
 from afm_core.transport import Session, TransportConfig
 from services._resume import ResumeFile
 from services._runner import (
@@ -27,6 +27,7 @@ from services._runner import (
     add_transport_args,
     service_cli,
 )
+from services._settings import add_settings, settings_of
 
 log = logging.getLogger("afm.inference")
 SERVICE = "inference"
@@ -156,70 +157,35 @@ def main(
         return serve(node, session, instrument, stopper, slow_ms)
 
 
+#: flags whose field name reads badly on a command line
+FLAGS = {
+    "model_path": "--model",
+    "debounce.windows": "--debounce",
+    "debounce.threshold_on": "--threshold-on",
+    "debounce.threshold_off": "--threshold-off",
+    "debounce.hysteresis": "--hysteresis",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
-    d = InferenceConfig()
     p = argparse.ArgumentParser(
         prog="afm inference",
         description="QRNN inference on the featurizer's windows: per micro-batch the mode 2 "
         "and 3 flags of every window (Modes), the forecast of the next period (Forecast) "
-        "and debounced onset/clear alerts (Alert).",
+        "and debounced onset/clear alerts (Alert). An alert source (--source-mode2/3) is a "
+        "flag source of the model (qrnn, qrnn_mean, qrnn_unit, harmonic, ptp) or both "
+        "(qrnn and harmonic agree); by default the model's choice.",
     )
-    p.add_argument("--model", metavar="PATH", help="model.ts (default: the shipped model)")
-    p.add_argument(
-        "--batch", type=int, default=d.batch, help="most windows a call (default: %(default)s)"
-    )
-    p.add_argument(
-        "--batch-ms",
-        type=float,
-        default=d.batch_ms,
-        help="a partial batch goes when its oldest window waited this (default: %(default)s)",
-    )
-    p.add_argument(
-        "--queue",
-        type=int,
-        default=d.queue,
-        help="windows waiting at most; the oldest beyond are dropped (default: %(default)s)",
-    )
-    p.add_argument(
-        "--forecast-every",
-        type=int,
-        default=d.forecast_every,
-        metavar="K",
-        help="forecast the next period of every K-th window, 0: none (default: %(default)s)",
-    )
-    p.add_argument(
-        "--debounce",
-        type=int,
-        default=d.debounce.windows,
-        metavar="K",
-        help="windows that must agree to change a mode's state (default: %(default)s)",
-    )
-    p.add_argument("--threshold-on", type=float, help="onset probability (default: the probe's)")
-    p.add_argument(
-        "--threshold-off", type=float, help="clear probability (default: on - hysteresis)"
-    )
-    p.add_argument(
-        "--hysteresis",
-        type=float,
-        default=d.debounce.hysteresis,
-        help="clear threshold below the onset one, if not given (default: %(default)s)",
-    )
-    for mode in (2, 3):
-        p.add_argument(
-            f"--source-mode{mode}",
-            metavar="SOURCE",
-            help=f"what mode {mode}'s alerts follow: a flag source of the model (qrnn, "
-            "qrnn_mean, qrnn_unit, harmonic, ptp) or both (qrnn and harmonic agree); "
-            "default: the model's choice",
-        )
-    p.add_argument(
+    add_settings(p, InferenceConfig, SERVICE, flags=FLAGS)
+    g = p.add_argument_group("the process")
+    g.add_argument(
         "--slow-ms",
         type=float,
         default=0.0,
         help="fault injection: sleep this long per batch (overload tests)",
     )
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
-    p.add_argument(
+    g.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
+    g.add_argument(
         "--nice",
         type=int,
         default=0,
@@ -231,30 +197,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def config_from_args(args: argparse.Namespace) -> InferenceConfig:
-    return InferenceConfig(
-        model_path=args.model,
-        batch=args.batch,
-        batch_ms=args.batch_ms,
-        queue=args.queue,
-        forecast_every=args.forecast_every,
-        debounce=DebounceConfig(
-            windows=args.debounce,
-            threshold_on=args.threshold_on,
-            threshold_off=args.threshold_off,
-            hysteresis=args.hysteresis,
-        ),
-        source_mode2=args.source_mode2,
-        source_mode3=args.source_mode3,
-    )
-
-
 def cli(argv: list[str] | None = None) -> int:
     return service_cli(
         "inference",
         build_parser(),
         argv,
-        config_from_args,
+        lambda a: settings_of(a, InferenceConfig, SERVICE),
         lambda a, config, transport: main(
             config, a.instrument, transport, a.slow_ms, a.threads, a.nice
         ),

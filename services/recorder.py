@@ -64,6 +64,7 @@ from services._runner import (
     raw_policy,
     service_cli,
 )
+from services._settings import add_settings, settings_of
 
 log = logging.getLogger("afm.recorder")
 SERVICE = "recorder"
@@ -79,7 +80,9 @@ class RecorderSettings(BaseModel):
     raw: Annotated[str, Field(description="Raw chunks: all, off, or every:N (seq % N == 0)")] = (
         "all"
     )
-    compression_raw: mcap_io.Compression = "none"
+    compression_raw: Annotated[
+        mcap_io.Compression, Field(description="Raw chunks (zstd: 1.23x on noisy int16)")
+    ] = "none"
     compression_json: Annotated[
         mcap_io.Compression, Field(description="Everything but raw: JSON and featurizer frames")
     ] = "zstd"
@@ -680,78 +683,19 @@ def main(settings: RecorderSettings, instrument: str, transport: TransportConfig
 
 
 def build_parser() -> argparse.ArgumentParser:
-    d = RecorderSettings()
     p = argparse.ArgumentParser(
         prog="afm record",
         description="Record every message of afm/<instrument>/** (or the keys named), bytes "
         "as received, to MCAP with schemas; rotates files; a SIGKILL loses at most the "
         "open chunks ('afm mcap recover' repairs the file).",
     )
-    p.add_argument("--out", default=d.out, metavar="DIR", help="directory (default: %(default)s)")
-    p.add_argument(
-        "--keys",
-        nargs="+",
-        default=d.names,
-        metavar="NAME",
-        help="key names under afm/<instrument>/, e.g. raw periods 'status/*' (default: **)",
-    )
-    p.add_argument(
-        "--raw",
-        default=d.raw,
-        help="raw chunks: all (default), off, or every:N (those with seq %% N == 0)",
-    )
-    p.add_argument("--compression-raw", choices=mcap_io.COMPRESSIONS, default=d.compression_raw)
-    p.add_argument(
-        "--compression-json",
-        choices=mcap_io.COMPRESSIONS,
-        default=d.compression_json,
-        help="for everything but raw (default: %(default)s)",
-    )
-    p.add_argument("--chunk-mb", type=float, default=d.chunk_mb, help="raw chunk size, MiB")
-    p.add_argument(
-        "--max-chunk-s",
-        type=float,
-        default=d.max_chunk_s,
-        help="a chunk is written at this age at the latest (default: %(default)s s)",
-    )
-    p.add_argument("--rotate-mb", type=float, default=d.rotate_mb, help="0: never")
-    p.add_argument("--rotate-s", type=float, default=d.rotate_s, help="0: never (default)")
-    p.add_argument(
-        "--buffer-mb", type=float, default=d.buffer_mb, help="receive buffer (default: %(default)s)"
-    )
-    p.add_argument(
-        "--retry-s",
-        type=float,
-        default=d.retry_s,
-        help="after a write error (a full disk), seconds before one new file is tried; "
-        "messages meanwhile are counted as dropped_write_error (default: %(default)s)",
-    )
-    p.add_argument(
-        "--no-views",
-        dest="views",
-        action="store_false",
-        help="do not write the Foxglove views (/afm/<i>/raw/envelope, .../periods/response, "
-        ".../windows/orbit, .../pred/orbit, .../modes/flags) beside the recorded messages",
-    )
+    add_settings(p, RecorderSettings, SERVICE, flags=FLAGS)
     add_transport_args(p)
     return p
 
 
-def settings_from_args(args: argparse.Namespace) -> RecorderSettings:
-    return RecorderSettings(
-        out=args.out,
-        names=args.keys,
-        raw=args.raw,
-        compression_raw=args.compression_raw,
-        compression_json=args.compression_json,
-        chunk_mb=args.chunk_mb,
-        max_chunk_s=args.max_chunk_s,
-        rotate_mb=args.rotate_mb,
-        rotate_s=args.rotate_s,
-        buffer_mb=args.buffer_mb,
-        retry_s=args.retry_s,
-        views=args.views,
-    )
+#: flags whose field name reads badly on a command line
+FLAGS = {"names": "--keys"}
 
 
 def cli(argv: list[str] | None = None) -> int:
@@ -759,7 +703,7 @@ def cli(argv: list[str] | None = None) -> int:
         "recorder",
         build_parser(),
         argv,
-        settings_from_args,
+        lambda a: settings_of(a, RecorderSettings, SERVICE),
         lambda a, settings, transport: main(settings, a.instrument, transport),
     )
 
