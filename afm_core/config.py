@@ -7,7 +7,7 @@ way the paper writes K_2.
 
 What a user gets wrong (a file that is not there, a value no command takes) is a
 :class:`UserError`: its message says, on one line, what is wrong and what to do, and
-``afm`` prints it and exits 2 (afm_core/cli.py). :func:`input_file`,
+``afm`` prints it and exits 2 (services/cli.py). :func:`input_file`,
 :func:`output_folder` and :func:`output_file` check the paths a command is given before
 it does any work.
 """

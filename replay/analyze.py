@@ -53,10 +53,10 @@ from pydantic import ValidationError
 
 from afm_core import keys
 from afm_core import messages as m
-from afm_core.cli import tidy
 from afm_core.config import UserError, describe, input_file, output_file
 from afm_core.features.node import FeaturizerConfig, FeaturizerNode
 from afm_core.model import flags as fl
+from afm_core.tidy import tidy
 from replay import mcap_io
 
 #: probabilities of the same window from batches of other sizes agree to this
@@ -683,9 +683,3 @@ def cli(argv: list[str] | None = None) -> int:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     print("\n".join(summary_lines(result)))
     return 0
-
-
-if __name__ == "__main__":
-    from afm_core.cli import main
-
-    sys.exit(main(["analyze", *sys.argv[1:]]))

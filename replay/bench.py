@@ -203,7 +203,7 @@ def bench_record(
     next); the result is the median of those ratios."""
     import statistics
 
-    from afm_core.bench import machine
+    from afm_core.about import machine
 
     base = Path(directory) if directory else None
     if base is not None:

@@ -800,9 +800,3 @@ def cli(argv: list[str] | None = None) -> int:
         )
     )
     return 0
-
-
-if __name__ == "__main__":
-    from afm_core.cli import main
-
-    sys.exit(main(["report", *sys.argv[1:]]))

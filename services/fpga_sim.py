@@ -25,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from afm_core import keys
 from afm_core import messages as m
+from afm_core.about import software_version
 from afm_core.config import ConfigError
 from afm_core.sim.fpga import (
     AdcConfig,
@@ -42,6 +43,7 @@ from services._runner import (
     add_transport_args,
     service_cli,
 )
+from services._sim_args import add_sim_params, progress_bars, sim_params
 
 log = logging.getLogger("afm.fpga_sim")
 SERVICE = "fpga_sim"
@@ -133,8 +135,6 @@ def compute_table(
     """The steady orbits of the settings' sweep (a progress bar on stderr unless
     ``quiet``, or ``progress`` called with 1 after every step); ValueError if some
     frequency has none (NaN orbits, whose Truth would end the service at its first tick)."""
-    from afm_core.cli import progress_bars
-
     s = settings.sweep
     total = len(plan_omegas(settings.sim, s)) * (2 if s.direction == "both" else 1)
     table = build_table(
@@ -379,8 +379,6 @@ class FpgaSim:
         seed = secrets.randbits(63) if s.adc.seed is None else s.adc.seed + self._runs
         self._runs += 1
         self.emu = FpgaEmulator(self.table, s.adc, s.sweep, s.instrument, self.run_id, seed)
-        from afm_core.cli import software_version
-
         config = json.loads(s.model_dump_json())
         config["adc"]["seed"] = seed  # this run's noise, reproducible from its record
 
@@ -515,8 +513,6 @@ class FpgaSim:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from afm_core.cli import add_sim_params
-
     p = argparse.ArgumentParser(
         prog="afm fpga-sim",
         description="The simulated FPGA: 250 MS/s int16 deflection chunks of the three-mode "
@@ -609,8 +605,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def settings_from_args(args: argparse.Namespace) -> FpgaSimSettings:
-    from afm_core.cli import sim_params
-
     snr = None if args.snr_db is None or args.snr_db == float("inf") else args.snr_db
     return FpgaSimSettings(
         instrument=args.instrument,
@@ -646,8 +640,6 @@ def main(settings: FpgaSimSettings, transport: TransportConfig, quiet: bool = Fa
     stopper = Stopper()
     steps = check_sweep(settings.sim, settings.adc, settings.sweep, settings.sweep_budget)
     done = [0]
-    from afm_core.cli import progress_bars
-
     bar = progress_bars(quiet)("steady orbits", steps)
 
     def progress(n: int) -> None:

@@ -54,6 +54,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from afm_core import foxglove_views as views
 from afm_core import keys
 from afm_core import messages as m
+from afm_core.about import software_version
 from afm_core.transport import Session, TransportConfig
 from replay import mcap_io
 from services._runner import (
@@ -643,8 +644,6 @@ def join_run(session: Session, instrument: str, rec: Recorder, timeout: float = 
 
 
 def main(settings: RecorderSettings, instrument: str, transport: TransportConfig) -> int:
-    from afm_core.cli import software_version
-
     stopper = Stopper()
     try:
         lock = claim_directory(Path(settings.out))

@@ -19,8 +19,8 @@ import torch
 
 from afm_core.config import UserError, input_file
 from afm_core.model import export
-from afm_core.model.data import Normalisation, target_io
 from afm_core.model.shipped import DEFAULT_MODEL
+from afm_core.model.transforms import Normalisation, target_io
 
 
 class ModelMismatch(ValueError):  # noqa: N818 (a mismatch, not a bug)

@@ -27,8 +27,9 @@ import numpy as np
 import torch
 
 from afm_core.model import export
-from afm_core.model.data import Normalisation, Windows, from_sweep, target_io
+from afm_core.model.data import Windows, from_sweep
 from afm_core.model.qrnn import QRNN, QRNNConfig
+from afm_core.model.transforms import Normalisation, target_io
 from afm_core.sim.params import preset
 from afm_core.sim.sweep import run_sweep, sweep_omegas
 

@@ -10,8 +10,8 @@ import sys
 import pytest
 
 from afm_core import keys
-from afm_core.bench import stream_commands
 from afm_core.model.predictor import DEFAULT_MODEL
+from services.bench import stream_commands
 from tests.integration.test_inference_chain import SWEEP, inference_cmd
 from tests.integration.test_record import RECORDER, Tap, _counter
 from tests.integration.test_stream import free_endpoint, start, stop
@@ -60,7 +60,7 @@ def record_live_run(directory, thin: int = 10) -> str:
 
 def analyze(path: str, out, *flags: str) -> dict:
     run = subprocess.run(
-        [sys.executable, "-m", "afm_core.cli", "analyze", path, "--json", str(out), *flags],
+        [sys.executable, "-m", "services.cli", "analyze", path, "--json", str(out), *flags],
         capture_output=True,
         text=True,
         timeout=120,

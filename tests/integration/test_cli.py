@@ -14,7 +14,7 @@ import pytest
 
 def afm(*args: str, cwd=None) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "afm_core.cli", *args],
+        [sys.executable, "-m", "services.cli", *args],
         capture_output=True,
         text=True,
         timeout=300,
@@ -52,7 +52,7 @@ def test_sim_sweep_writes_npz_and_plot(tmp_path) -> None:
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
     assert summary["steps"] == 16
-    assert summary["forward"]["tapping"] is not None
+    assert summary["forward"]["tapping"]  # one span or more
     with np.load(tmp_path / "s.npz") as data:
         assert data["q"].shape == (16, 3, 100)
         assert data["u"].shape == (16, 100)
@@ -154,7 +154,7 @@ def test_everyday_mistakes_are_one_line_exit_2_nothing_created(tmp_path, argv, f
     before = _tree(tmp_path)
     t = time.monotonic()
     out = subprocess.run(
-        [sys.executable, "-m", "afm_core.cli", *argv],
+        [sys.executable, "-m", "services.cli", *argv],
         capture_output=True,
         text=True,
         timeout=60,

@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from afm_core.model import export
-from afm_core.model.data import Normalisation
 from afm_core.model.qrnn import QRNN, QRNNConfig
+from afm_core.model.transforms import Normalisation
 
 
 @pytest.mark.slow
@@ -31,7 +31,7 @@ def test_afm_eval_scores_the_baselines_and_updates_the_manifest(tmp_path) -> Non
     export.save(model, path, manifest)
     env = {**os.environ, "AFM_CACHE": str(tmp_path / "cache")}
     out = tmp_path / "eval"
-    cmd = [sys.executable, "-m", "afm_core.cli", "eval", str(path), "--out", str(out)]
+    cmd = [sys.executable, "-m", "services.cli", "eval", str(path), "--out", str(out)]
     cmd += ["--noise", "0.5", "--k", "2", "--update-manifest", "-q"]
     subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=600)
 

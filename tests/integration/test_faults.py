@@ -87,7 +87,7 @@ def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
     out, err = open(tmp_path / "up.out", "w+"), open(tmp_path / "up.err", "w+")  # noqa: SIM115
     argv = ["up", "--port", str(port), "--record", str(rec), "--record-raw", "every:100"]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "afm_core.cli", *argv, "--log-level", "INFO"],
+        [sys.executable, "-m", "services.cli", *argv, "--log-level", "INFO"],
         stdout=out,
         stderr=err,
     )

@@ -18,8 +18,8 @@ import pytest
 
 from afm_core import keys
 from afm_core import messages as m
-from afm_core.bench import stream_commands
 from afm_core.transport import free_endpoint
+from services.bench import stream_commands
 from tests.helpers import log_of, poll
 from tests.integration.test_inference_chain import inference_cmd
 from tests.integration.test_stream import Listener, start, stop

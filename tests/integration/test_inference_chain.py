@@ -13,8 +13,8 @@ import pytest
 
 from afm_core import keys
 from afm_core import messages as m
-from afm_core.bench import stream_commands
 from afm_core.model.predictor import DEFAULT_MODEL
+from services.bench import stream_commands
 from tests.helpers import log_of
 from tests.integration.test_stream import Listener, free_endpoint, start, stop
 from tests.unit.test_inference import build_tiny_model
@@ -318,7 +318,7 @@ def test_bench_pipeline_prints_its_measurements(small_model) -> None:
         [
             sys.executable,
             "-m",
-            "afm_core.cli",
+            "services.cli",
             "bench",
             "pipeline",
             "--seconds",

@@ -15,9 +15,9 @@ import pytest
 
 from afm_core import keys
 from afm_core import messages as m
-from afm_core.bench import stream_commands
 from afm_core.transport import Session, TransportConfig
 from replay import mcap_io
+from services.bench import stream_commands
 from tests.foxglove_check import foxglove_readable
 from tests.helpers import log_of, poll
 from tests.integration.test_stream import SWEEP, free_endpoint, start, stop
@@ -154,7 +154,7 @@ def test_a_live_run_is_recorded_byte_for_byte(live) -> None:
     assert json.loads(run["config"])["sweep"]["step_hz"] == 500
     # afm inspect prints the same summary
     cli = subprocess.run(
-        [sys.executable, "-m", "afm_core.cli", "inspect", path], capture_output=True, text=True
+        [sys.executable, "-m", "services.cli", "inspect", path], capture_output=True, text=True
     )
     assert cli.returncode == 0 and json.loads(cli.stdout)["messages"] == s["messages"]
     for name in ("fpga_sim", "featurizer"):
@@ -195,7 +195,7 @@ def test_replay_into_a_second_recorder_gives_the_same_messages_in_order(live) ->
         assert tap2.wait_for(lambda t: t.status("recorder", "sim0-replay"), 30)
         rate = 1.0
         play = subprocess.run(
-            [sys.executable, "-m", "afm_core.cli", "replay", path, "-e", ep2, "--rate", "1"],
+            [sys.executable, "-m", "services.cli", "replay", path, "-e", ep2, "--rate", "1"],
             capture_output=True,
             text=True,
             timeout=120,
@@ -266,7 +266,7 @@ def test_sigkill_mid_run_then_recover_keeps_everything_up_to_the_last_chunk(live
         list(mcap_io.read_messages(crashed))
     fixed = tmp / "fixed.mcap"
     cli = subprocess.run(
-        [sys.executable, "-m", "afm_core.cli", "mcap", "recover", str(crashed), "-o", str(fixed)],
+        [sys.executable, "-m", "services.cli", "mcap", "recover", str(crashed), "-o", str(fixed)],
         capture_output=True,
         text=True,
     )
@@ -295,7 +295,7 @@ def test_sigkill_mid_run_then_recover_keeps_everything_up_to_the_last_chunk(live
 
 def test_up_with_record_adds_the_recorder_and_finishes_its_file(tmp_path) -> None:
     port = free_endpoint().rsplit(":", 1)[1]
-    cmd = [sys.executable, "-m", "afm_core.cli", "up", "--port", port, "--duration", "4"]
+    cmd = [sys.executable, "-m", "services.cli", "up", "--port", port, "--duration", "4"]
     out = subprocess.run(
         [*cmd, "--record", str(tmp_path), "-q"],
         capture_output=True,
@@ -316,7 +316,7 @@ def test_up_with_record_adds_the_recorder_and_finishes_its_file(tmp_path) -> Non
 
 @pytest.mark.slow
 def test_bench_record_prints_the_recorder_beside_the_disk(tmp_path) -> None:
-    cmd = [sys.executable, "-m", "afm_core.cli", "bench", "record", "--seconds", "0.3"]
+    cmd = [sys.executable, "-m", "services.cli", "bench", "record", "--seconds", "0.3"]
     out = subprocess.run(
         [*cmd, "--dir", str(tmp_path)],
         capture_output=True,

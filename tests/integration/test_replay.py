@@ -18,7 +18,7 @@ from replay import mcap_io as io
 from tests.helpers import log_of, poll, spawn
 from tests.unit.test_mcap_io import synthetic
 
-REPLAY = [sys.executable, "-m", "afm_core.cli", "replay"]
+REPLAY = [sys.executable, "-m", "services.cli", "replay"]
 
 #: what the consumer spends on a message: the replay at rate max is done putting while
 #: most of the recording is still on its way. Before the replay drained, of these 1201

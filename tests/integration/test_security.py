@@ -280,7 +280,7 @@ def test_afm_up_secure_runs_the_pipeline_for_a_read_only_controller(tmp_path) ->
     net = tmp_path / "net"
     log = open(tmp_path / "up.err", "w+")  # noqa: SIM115 (a file: a pipe could fill and block)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "afm_core.cli", "up", "--secure", str(net), "--port", str(port)],
+        [sys.executable, "-m", "services.cli", "up", "--secure", str(net), "--port", str(port)],
         stdout=subprocess.DEVNULL,
         stderr=log,
         text=True,

@@ -14,8 +14,8 @@ import pytest
 
 from afm_core import keys
 from afm_core import messages as m
-from afm_core.bench import stream_commands
 from afm_core.transport import QueryError, Session, TransportConfig, free_endpoint
+from services.bench import stream_commands
 from tests.helpers import log_of, poll, spawn
 
 SWEEP = ["--start-hz", "165000", "--stop-hz", "167000", "--step-hz", "500", "--dwell", "0.004"]

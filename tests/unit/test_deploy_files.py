@@ -51,7 +51,7 @@ def test_every_service_is_a_client_of_the_router_with_an_explicit_endpoint() -> 
 
 
 def test_compose_commands_are_real_afm_commands() -> None:
-    from afm_core.cli import SERVICES
+    from services.cli import SERVICES
 
     for name in APP_SERVICES:
         assert compose()["services"][name]["command"][0] in SERVICES, name

@@ -10,9 +10,9 @@ import torch
 
 from afm_core.model import export
 from afm_core.model import flags as fl
-from afm_core.model.data import Normalisation, fundamental
 from afm_core.model.predictor import ModelMismatch, Predictor
 from afm_core.model.qrnn import QRNN, QRNNConfig
+from afm_core.model.transforms import Normalisation, fundamental
 
 
 def test_auc_against_a_direct_count() -> None:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from afm_core.model.data import Normalisation, from_sweep, window_noise
+from afm_core.model.data import from_sweep, window_noise
+from afm_core.model.transforms import Normalisation
 from afm_core.sim.params import preset
 from afm_core.sim.sweep import run_sweep, sweep_omegas
 
@@ -76,7 +77,7 @@ def test_window_noise_has_the_spectrum_of_the_featurizers_own_windows() -> None:
 
 
 def test_fundamental_fit_takes_exactly_the_drive_frequency_out() -> None:
-    from afm_core.model.data import fundamental
+    from afm_core.model.transforms import fundamental
 
     n = 300
     th = 2 * np.pi * np.arange(n) / n

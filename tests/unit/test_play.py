@@ -132,7 +132,7 @@ def test_a_replay_nobody_takes_says_what_to_start(tmp_path, capsys) -> None:
     """Nothing listens where the replay connects: exit 1, the summary, then one line
     naming what to start and the instrument to give it."""
     from afm_core.transport import TransportConfig, free_endpoint
-    from replay.play import main
+    from services.replay import main
 
     path = tmp_path / "r.mcap"
     f = io.McapFile(path)

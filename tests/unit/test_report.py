@@ -131,7 +131,7 @@ def test_report_of_a_raw_only_recording_says_what_it_left_out(tmp_path, small_ta
     rec = tmp_path / "raw.mcap"
     write_run(rec, plan, table)  # raw, truth, periods, windows: no inference
     out = subprocess.run(
-        [sys.executable, "-m", "afm_core.cli", "report", str(rec), "-o", str(tmp_path / "r")],
+        [sys.executable, "-m", "services.cli", "report", str(rec), "-o", str(tmp_path / "r")],
         capture_output=True,
         text=True,
         timeout=120,
@@ -279,7 +279,7 @@ def test_report_goes_beside_the_recording_by_default(tmp_path, recorded):
     copy = tmp_path / "a.mcap"
     shutil.copy(rec, copy)
     out = subprocess.run(
-        [sys.executable, "-m", "afm_core.cli", "report", str(copy)],
+        [sys.executable, "-m", "services.cli", "report", str(copy)],
         capture_output=True,
         text=True,
         timeout=120,
@@ -289,7 +289,7 @@ def test_report_goes_beside_the_recording_by_default(tmp_path, recorded):
     assert said["out"] == str(tmp_path / "a-report")
     assert (tmp_path / "a-report" / "index.html").is_file()
     help = subprocess.run(
-        [sys.executable, "-m", "afm_core.cli", "report", "--help"],
+        [sys.executable, "-m", "services.cli", "report", "--help"],
         capture_output=True,
         text=True,
         timeout=60,

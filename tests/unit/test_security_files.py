@@ -119,7 +119,7 @@ def test_secure_init_in_a_world_writable_folder_exits_2_in_one_line(tmp_path) ->
     d.mkdir()
     os.chmod(d, 0o777)
     out = subprocess.run(
-        [sys.executable, "-m", "afm_core.cli", "secure", "init", str(d)],
+        [sys.executable, "-m", "services.cli", "secure", "init", str(d)],
         capture_output=True,
         text=True,
         timeout=60,

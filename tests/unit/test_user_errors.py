@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 from pydantic import BaseModel, Field
 
-from afm_core.cli import tidy
 from afm_core.config import UserError, describe, input_file, output_file, output_folder
+from afm_core.tidy import tidy
 
 
 def test_input_file_says_what_is_wrong(tmp_path) -> None:

@@ -24,7 +24,7 @@ import numpy as np
 
 from afm_core import keys
 from afm_core import messages as m
-from afm_core.bench import machine
+from afm_core.about import machine
 from afm_core.transport import Session, TransportConfig, free_endpoint
 
 REALTIME_SPS = 250e6

@@ -3,13 +3,12 @@ measured in the same run, as a plain dict for JSON."""
 
 from __future__ import annotations
 
-import os
-import platform
 import time
 from collections.abc import Callable
 
 import numpy as np
 
+from afm_core.about import machine
 from afm_core.sim.params import SimParams, preset
 from afm_core.sim.sweep import run_sweep
 
@@ -17,17 +16,6 @@ from afm_core.sim.sweep import run_sweep
 #: time-stepping simulator can reach (the damping switch leaves about 1e-6 of
 #: period-to-period noise without event location).
 BASELINE_TOL = 1e-6
-
-
-def machine() -> dict:
-    import numba
-
-    return {
-        "cpus": os.cpu_count(),
-        "numba_threads": numba.get_num_threads(),
-        "python": platform.python_version(),
-        "processor": platform.machine(),
-    }
 
 
 def bench_sim(

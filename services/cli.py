@@ -1,4 +1,7 @@
-"""``afm``: the one command of ModeWatch. ``afm --help`` lists the subcommands."""
+"""``afm``: the one command of ModeWatch. ``afm --help`` lists the subcommands.
+
+The face of the library: argv in, a command run, one line on a mistake (exit 2). Each
+service keeps its own parser; ``afm NAME ...`` hands it the rest of the line."""
 
 from __future__ import annotations
 
@@ -7,30 +10,17 @@ import functools
 import json
 import sys
 import time
-from collections.abc import Callable, Sequence
-from importlib.metadata import PackageNotFoundError, version
+from collections.abc import Sequence
 from pathlib import Path
 
 from pydantic import ValidationError
 
-from afm_core.config import UserError, describe, input_file, layered, output_folder
+from afm_core.about import software_version
+from afm_core.config import UserError, describe, input_file, output_folder
+from afm_core.tidy import tidy
+from services._sim_args import add_sim_params, progress_bars, sim_params
 
 EPILOG = "Run 'afm COMMAND --help' for a command's options."
-#: significant digits of the floats afm prints: float32's, which the model computes in;
-#: enough for every quantity here and none of a float's binary tail (1.0554999999999999)
-DIGITS = 7
-
-
-def tidy(x, digits: int = DIGITS):
-    """``x`` (JSON-ready: dicts, lists, numbers) with every float rounded to ``digits``
-    significant digits; ints, bools and the rest as they are."""
-    if isinstance(x, float):
-        return float(f"{x:.{digits}g}")
-    if isinstance(x, dict):
-        return {k: tidy(v, digits) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [tidy(v, digits) for v in x]
-    return x
 
 
 def print_json(x, indent: int = 2) -> None:
@@ -64,73 +54,6 @@ def check_args(parser: argparse.ArgumentParser, argv: Sequence[str]) -> None:
     before it starts anything) is a UsageError, one line."""
     parser.error = functools.partial(_refuse, parser)
     parser.parse_args(argv)
-
-
-def software_version() -> str:
-    try:
-        return version("modewatch")
-    except PackageNotFoundError:
-        return "0+unknown"
-
-
-def progress_bars(quiet: bool) -> Callable[[str, int], Callable[[int], None] | None]:
-    """A factory of tqdm progress callbacks on stderr (silent with --quiet)."""
-
-    def make(label: str, total: int) -> Callable[[int], None] | None:
-        if quiet:
-            return None
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, desc=label, unit="step", file=sys.stderr, leave=False)
-
-        def update(n: int) -> None:
-            bar.update(n)
-            if bar.n >= bar.total:
-                bar.close()
-
-        return update
-
-    return make
-
-
-def add_sim_params(p: argparse.ArgumentParser, config_flag: str = "--config") -> None:
-    """The flags that choose simulator parameters, shared by every command that simulates.
-
-    Services spell the TOML flag ``--sim-config``: their ``-c/--config`` is Zenoh's."""
-    from afm_core.sim.params import PRESETS
-
-    p.add_argument(
-        "--preset",
-        choices=sorted(PRESETS),
-        default="dataset1",
-        help="parameter preset (paper Fig. 2): dataset1 K2=39.739 K3=294, "
-        "dataset2 K2=37.739 K3=300 (default: %(default)s)",
-    )
-    p.add_argument(
-        config_flag,
-        dest="sim_config",
-        metavar="FILE.toml",
-        help="TOML file of parameters ([sim] table or top level)",
-    )
-    p.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="override one parameter, repeatable: y=0.0041, K2=37.7, Q=300,600,900, "
-        "modulus_gpa=1.1, tip_sample=false",
-    )
-    p.add_argument(
-        "--y", type=float, help="drive amplitude in gaps (default: the preset's largest)"
-    )
-
-
-def sim_params(args: argparse.Namespace):
-    from afm_core.sim.params import SimParams, preset
-
-    sets = list(args.sets) + ([f"y={args.y}"] if args.y is not None else [])
-    return layered(SimParams, preset(args.preset), args.sim_config, sets, table="sim")
 
 
 def _cmd_sim_sweep(args: argparse.Namespace) -> int:
@@ -167,7 +90,7 @@ def _cmd_sim_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_sim(args: argparse.Namespace) -> int:
-    from afm_core.bench import bench_sim
+    from services.bench import bench_sim
 
     out = bench_sim(
         steps=args.steps,
@@ -288,7 +211,7 @@ def _cmd_mcap_recover(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_stream(args: argparse.Namespace) -> int:
-    from afm_core.bench import bench_stream
+    from services.bench import bench_stream
 
     print(json.dumps(bench_stream(seconds=args.seconds, chunk=args.chunk), indent=2))
     return 0
@@ -297,7 +220,7 @@ def _cmd_bench_stream(args: argparse.Namespace) -> int:
 def _cmd_bench_pipeline(args: argparse.Namespace) -> int:
     import shlex
 
-    from afm_core.bench_pipeline import bench_pipeline
+    from services.bench_pipeline import bench_pipeline
 
     out = bench_pipeline(
         seconds=args.soak or args.seconds,
@@ -630,7 +553,7 @@ SERVICES = {
     ),
     "record": ("services.recorder", "record afm/<instrument>/** to rotating MCAP files"),
     "router": ("services.router", "a Zenoh router for machines without zenohd (scale-out)"),
-    "replay": ("replay.play", "republish an MCAP recording with its original timing"),
+    "replay": ("services.replay", "republish an MCAP recording with its original timing"),
     "analyze": (
         "replay.analyze",
         "re-run featurizer and inference offline on a recording: flags, alerts, speed, "
