@@ -1,0 +1,177 @@
+"""The sweeps ``afm eval`` scores a model on and calibrates its probes with: the held-out
+conditions (a)-(c), the calibration conditions, the noise unit, and each sweep's steady
+orbits as the featurizer's windows carry them, simulated once and cached by content, or
+read from a file of ``afm sim sweep`` and resampled to the model's points a period."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import zipfile
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from afm_core.config import UserError, input_file
+from afm_core.model.data import channels, featurizer_noise
+from afm_core.sim.params import SimParams, preset
+from afm_core.sim.sweep import SweepResult, run_sweep, sweep_omegas
+
+ONE_GAP_RMS_NM = 7.07  # RMS of a sine of one gap (10 nm) amplitude: the noise unit
+NOISE_PERCENT = (0.0, 0.5, 2.0)
+GEOMETRY3 = {"K": (1.0, 38.739, 297.0)}  # between dataset1 and dataset2
+
+
+@dataclass(frozen=True)
+class Condition:
+    """A simulated sweep: a preset, its drive amplitude, optional overrides, the grid."""
+
+    name: str
+    description: str
+    preset: str
+    y: float
+    overrides: dict = field(default_factory=dict)
+    coarse: tuple[float, float, float] = (0.97, 1.07, 0.002)
+    fine_step: float = 1e-4
+    fine_halfwidth: float = 0.004
+    offset: float = 0.0  # shift of the whole grid (held-out frequencies)
+
+    def params(self) -> SimParams:
+        base = preset(self.preset)
+        return base.model_copy(update={"y": self.y, **self.overrides})
+
+    def omegas(self) -> np.ndarray:
+        p = self.params()
+        centre = float(np.sqrt(p.K[2]) / 17) + 0.0005  # the 17:1 peak, hardened a little
+        coarse = sweep_omegas(*self.coarse)
+        half = self.fine_halfwidth
+        fine = sweep_omegas(centre - half, centre + half, self.fine_step)
+        grid = np.union1d(np.round(coarse, 6), np.round(fine, 6)) + self.offset
+        return grid
+
+    def key(self, points: int, transient: int) -> str:
+        text = json.dumps([asdict(self), points, transient], sort_keys=True, default=str)
+        return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+EVAL_CONDITIONS = (
+    Condition(
+        "d1_heldout",
+        "(a) dataset1 y=0.0063, held-out frequencies",
+        "dataset1",
+        0.0063,
+        offset=0.001,
+        fine_step=2e-4,
+    ),
+    Condition("d2", "(b) dataset2 y=0.0062 (other material)", "dataset2", 0.0062),
+    Condition("d1_other_y", "(c) dataset1 y=0.0026 (other drive amplitude)", "dataset1", 0.0026),
+)
+CAL_DATASET1 = tuple(
+    Condition(
+        f"cal_d1_y{y:g}", f"dataset1 y={y:g}, training frequencies", "dataset1", y, fine_step=2e-4
+    )
+    for y in (0.0063, 0.0041, 0.0031)
+)
+CAL_GEOMETRIES = CAL_DATASET1 + tuple(
+    Condition(
+        f"cal_g3_y{y:g}",
+        f"K=(1, 38.739, 297) y={y:g}",
+        "dataset1",
+        y,
+        overrides=GEOMETRY3,
+        fine_step=2e-4,
+    )
+    for y in (0.0063, 0.0041)
+)
+CALIBRATIONS = {"dataset1": CAL_DATASET1, "geometries": CAL_GEOMETRIES}
+
+
+def simulate(
+    c: Condition,
+    points: int,
+    transient: int = 8,
+    cache: Path | None = None,
+    progress: Callable[[str, int], Callable[[int], None] | None] = lambda label, n: None,
+) -> SweepResult:
+    """The condition's sweep (forward then backward), cached in ``cache`` by content."""
+    path = cache / f"{c.name}-{c.key(points, transient)}.npz" if cache else None
+    if path is not None and path.exists():
+        return SweepResult.load(path)
+    omegas = c.omegas()
+    r = run_sweep(
+        c.params(),
+        omegas,
+        "both",
+        points,
+        progress=progress(c.name, 2 * omegas.size),
+        transient_periods=transient,
+    )
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        r.save(path)
+    return r
+
+
+def sweeps_for(conditions, points: int, transient: int, cache: Path | None, progress):
+    return {c.name: simulate(c, points, transient, cache, progress) for c in conditions}
+
+
+def resample_sweep(r: SweepResult, points: int) -> SweepResult:
+    """A sweep at another number of points a period (FFT resampling of periodic orbits)."""
+    if r.points_per_period == points:
+        return r
+    from dataclasses import replace
+
+    from scipy.signal import resample
+
+    def rs(a: np.ndarray) -> np.ndarray:
+        return resample(a, points, axis=-1) if a.size else np.zeros((*a.shape[:-1], points))
+
+    q, qdot = rs(r.q), rs(r.qdot)
+    return replace(
+        r,
+        q=q,
+        qdot=qdot,
+        u=q.sum(axis=1),
+        udot=qdot.sum(axis=1),
+        transient_q=rs(r.transient_q),
+        transient_qdot=rs(r.transient_qdot),
+        points_per_period=points,
+    )
+
+
+def cache_dir() -> Path:
+    """Where simulated evaluation sweeps are kept ($AFM_CACHE, else ~/.cache/modewatch)."""
+    import os
+
+    return Path(os.environ.get("AFM_CACHE", Path.home() / ".cache" / "modewatch")) / "sweeps"
+
+
+def load_sweep(path: str | Path) -> SweepResult:
+    """A sweep file of ``afm sim sweep``; UserError if ``path`` is not one."""
+    input_file(path, "a sweep (.npz of afm sim sweep)", ".npz")
+    try:
+        if not zipfile.is_zipfile(path):
+            raise ValueError("not an .npz archive")
+        return SweepResult.load(path)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        why = str(exc).split(". ")[0].strip() or type(exc).__name__
+        raise UserError(
+            f"{path}: not a sweep of afm sim sweep ({why}); make one with afm sim sweep --out"
+        ) from None
+
+
+def steady_windows(r: SweepResult) -> np.ndarray:
+    """float32 (S, N, 2): every step's steady orbit as the featurizer sees it (u nm, u-dot nm/s)."""
+    p = r.params
+    return channels(r.q, r.qdot, p.gap_nm, p.omega0_rad_s)
+
+
+def noisy_runs(clean: np.ndarray, k: int, noise_nm: float, rng: np.random.Generator) -> np.ndarray:
+    """(S, k, N, 2): k consecutive periods of each steady orbit with independent noise."""
+    runs = np.repeat(clean[:, None], k, axis=1)
+    if noise_nm > 0:
+        runs = runs + featurizer_noise(runs.shape[:-1], noise_nm, rng)
+    return runs
