@@ -4,8 +4,8 @@ Pure: no I/O, no clock (every call is given the time). Windows of every message 
 checked and queued; a bounded queue drops its *oldest* windows when the model falls
 behind (counted: the newest windows are what a controller needs). The queue is analysed
 in micro-batches of up to ``batch`` windows: a batch is due when it is full or when its
-oldest window has waited ``batch_ms`` (the service, which owns the clock, asks
-:meth:`InferenceNode.due` and flushes). Per batch:
+oldest window has waited ``batch_ms`` (the service, which owns the clock, polls:
+:meth:`InferenceNode.poll`). Per batch:
 
 - one model call over the windows (B, N, 2) gives the last layer's cells, the features
   of every flag source (:func:`afm_core.model.flags.window_features`) and the calibrated
@@ -41,7 +41,7 @@ again): after :data:`afm_core.streams.RESYNC_AFTER` messages it is taken up (``r
 
 from __future__ import annotations
 
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,9 +54,10 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.model.flags import MODES, FlagSet, window_features
 from afm_core.model.predictor import ModelMismatch, Predictor
-from afm_core.streams import Position, Resync, RunGate, jump_limit, missed_before
+from afm_core.node import Clock, Node, Output
+from afm_core.pipeline import INFERENCE
+from afm_core.streams import Position, Resync, jump_limit
 
-Output = tuple[str, m.Message, dict[str, np.ndarray]]
 #: the sources that ``both`` combines
 BOTH = ("qrnn", "harmonic")
 #: two windows' start samples disagree with their period count by more than this fraction
@@ -240,9 +241,12 @@ class Batch:
     forecast: np.ndarray  # (F, N, 2)
 
 
-class InferenceNode:
-    """``process_payload(payload, now_ns) -> list[(key name, message, arrays)]``; counts in
-    ``counters``; ``latency`` holds window publish -> flags emitted."""
+class InferenceNode(Node):
+    """The inference stage (:data:`afm_core.pipeline.INFERENCE`): windows in (``process``;
+    ``process_payload`` analyses every full batch at once, the offline path), batches
+    analysed when ``poll`` finds one due; ``latency`` holds window publish -> flags."""
+
+    STAGE = INFERENCE
 
     def __init__(
         self,
@@ -250,6 +254,7 @@ class InferenceNode:
         predictor: Predictor | None = None,
         on_reject: Callable[[str, str], None] | None = None,
     ) -> None:
+        super().__init__(on_reject)
         self.config = c = config or InferenceConfig()
         self.predictor = predictor or Predictor.load(c.model_path)
         manifest = self.predictor.manifest
@@ -260,8 +265,6 @@ class InferenceNode:
             )
         self.flagset = FlagSet.from_dict(manifest["flags"])
         self.model_name = f"{manifest.get('preset', '?')}:{c.model_path or 'default'}"
-        self.counters: Counter[str] = Counter()
-        self.on_reject = on_reject or (lambda reason, detail: None)
         self.latency = Latency(c.latency_samples)
         self.mismatch: str | None = None
         self.units = {mode: self.flagset.selected_units(mode) for mode in MODES}
@@ -289,13 +292,6 @@ class InferenceNode:
             self.debouncers[mode] = Debouncer(mode, names, on, off, d.windows)
         self._warm_up()
         self.queue: deque[Window] = deque()
-        self._run: str | None = None
-        #: where a predecessor of this node stopped (the service hands it over at start):
-        #: a restart mid-run counts as missed what came after it, not the whole run
-        self.resumed: Position | None = None
-        #: the run followed; the service announces each run/start it hears
-        self.runs = RunGate()
-        self._seq_out = dict.fromkeys((keys.PRED, keys.MODES, keys.ALERTS), 0)
         self._new_run_state()
 
     def _warm_up(self) -> None:
@@ -324,16 +320,6 @@ class InferenceNode:
         self._producer = ""  # the featurizer that feeds this run ("": not known yet)
         self._resync = Resync()
 
-    def _reject(self, reason: str, detail: str) -> list[Output]:
-        self.counters["rejected"] += 1
-        self.counters[f"rejected_{reason}"] += 1
-        self.on_reject(reason, detail)
-        return []
-
-    @property
-    def run_id(self) -> str:
-        return self._run or ""
-
     def position(self) -> Position | None:
         """The last windows message accepted, for a successor (None before any)."""
         if self._run is None or self._last_msg_seq is None:
@@ -341,6 +327,11 @@ class InferenceNode:
         return Position(run_id=self._run, seq=self._last_msg_seq)
 
     # --- input ----------------------------------------------------------------------
+    def take(self, name: str, payload: bytes, now_ns: int) -> list[Output]:
+        if name != keys.WINDOWS:
+            raise ValueError(f"inference reads windows, not {name}")
+        return self.ingest(payload, now_ns)
+
     def process_payload(self, payload: bytes, now_ns: int) -> list[Output]:
         """Queue one windows payload and analyse every batch that is then full."""
         out = self.ingest(payload, now_ns)
@@ -355,36 +346,33 @@ class InferenceNode:
         try:
             d = m.decode(payload, expect=m.PeriodWindows)
         except m.MessageError as exc:
-            return self._reject(exc.reason, str(exc))
+            return self.reject(exc.reason, str(exc))
         msg, a = d.msg, d.arrays
         try:
             self.predictor.check_stream(msg.points_per_period, msg.channels)
         except ModelMismatch as exc:
             self.mismatch = self.mismatch or str(exc)
-            return self._reject("model_mismatch", str(exc))
+            return self.reject("model_mismatch", str(exc))
         if msg.n_windows == 0:
             self.counters["empty_messages"] += 1
             return []
         w = a["windows"]
         if not (np.isfinite(w).all() and np.isfinite(a["drive_frequency_hz"]).all()):
-            return self._reject("nan", f"windows message seq {msg.seq} holds NaN or infinity")
+            return self.reject("nan", f"windows message seq {msg.seq} holds NaN or infinity")
         if np.any(a["drive_frequency_hz"] <= 0):
-            return self._reject("bad_frequency", f"drive frequency <= 0 in seq {msg.seq}")
+            return self.reject("bad_frequency", f"drive frequency <= 0 in seq {msg.seq}")
         index = a["period_index"]
         if np.any(np.diff(index) <= 0):
-            return self._reject("out_of_order", f"periods {index.tolist()} within seq {msg.seq}")
+            return self.reject("out_of_order", f"periods {index.tolist()} within seq {msg.seq}")
         if not self.runs.admit(msg.run_id, msg.seq):
-            return self._reject(
+            return self.reject(
                 "other_run",
                 f"windows of run {msg.run_id!r} while {self._run!r} runs, and no run/start of it",
             )
         out: list[Output] = []
         if msg.run_id != self._run:
             out += self._run_change(msg.run_id, now_ns)
-            if msg.seq > 0:  # a run under way: this node started (or restarted) mid-run
-                missed, _ = missed_before(self.resumed, msg.run_id, msg.seq)
-                self.counters["messages_before_join"] += missed
-            self.resumed = None  # it speaks of one run only
+            self.joined(msg.run_id, msg.seq, "messages")
         last_seq = self._last_msg_seq
         refused = self._refuse(msg, index, now_ns)
         restarted = False
@@ -394,7 +382,7 @@ class InferenceNode:
             # featurizer (its seq and periods count from 0 again; its first messages can
             # go before it has learnt of this subscriber, so it may start past 0)
             if not self._resync.offer(msg.seq, (msg.run_id, msg.producer)):
-                return self._reject(*refused)
+                return self.reject(*refused)
             restarted = True
             self.counters["resyncs"] += 1
             self._upstream_restart(float(a["start_sample"][0]))
@@ -504,7 +492,7 @@ class InferenceNode:
             self.counters["resets_run_change"] += 1
         self._run = run_id
         self._new_run_state()
-        self._seq_out = dict.fromkeys(self._seq_out, 0)
+        self.restart_seqs()
         return out
 
     # --- batching -------------------------------------------------------------------
@@ -525,19 +513,37 @@ class InferenceNode:
             return 0.0
         return max(0.0, (self.queue[0].received_ns + self.config.batch_ms * 1e6 - now_ns) / 1e9)
 
-    def step(self, now_ns: int) -> list[Output]:
-        """Analyse one batch and emit it at ``now_ns`` (the offline path; the service calls
-        :meth:`analyse` and :meth:`emit` so that publish time includes the model's)."""
+    def poll(self, now_ns: int, clock: Clock) -> list[Output]:
+        """The batch due at ``now_ns``, if one is: analysed, then stamped with ``clock()``
+        (so that publish time and latency include the model's time)."""
+        if not self.due(now_ns):
+            return []
         batch = self.analyse()
+        return self.emit(batch, clock()) if batch else []
+
+    def step(self, now_ns: int, size: int | None = None) -> list[Output]:
+        """Analyse one batch (of ``size`` windows, ``batch`` by default) and emit it at
+        ``now_ns``, due or not (the offline path: message time is the clock)."""
+        batch = self.analyse(size)
         return self.emit(batch, now_ns) if batch else []
 
-    def analyse(self) -> Batch | None:
-        """Run the model over the next batch of queued windows (up to ``batch``) of one run."""
+    def state(self) -> str:
+        """Windows the model cannot read are the network's input, never this service's
+        configuration: refused and counted (``rejected_model_mismatch``), and the node
+        waits for windows it can read; its state says why nothing is analysed."""
+        if self.mismatch and not self.counters["windows_analysed"]:
+            return f"waiting: every windows message refused ({self.mismatch})"
+        return "running"
+
+    def analyse(self, size: int | None = None) -> Batch | None:
+        """Run the model over the next batch of queued windows of one run: up to ``size``
+        (``batch`` by default)."""
         if not self.queue:
             return None
         run = self.queue[0].run_id
+        size = size or self.config.batch
         wins: list[Window] = []
-        while self.queue and len(wins) < self.config.batch and self.queue[0].run_id == run:
+        while self.queue and len(wins) < size and self.queue[0].run_id == run:
             wins.append(self.queue.popleft())
         x = np.ascontiguousarray(np.stack([w.x for w in wins]).transpose(0, 2, 1))  # (B, N, 2)
         step = self.predictor(x)
@@ -566,9 +572,9 @@ class InferenceNode:
 
     # --- output ---------------------------------------------------------------------
     def _envelope(self, win: Window, name: str, now_ns: int) -> dict:
-        seq = self._seq_out[name]
-        self._seq_out[name] = seq + 1
-        return dict(instrument=win.instrument, run_id=win.run_id, seq=seq, t_ns=now_ns)
+        return dict(
+            instrument=win.instrument, run_id=win.run_id, seq=self.next_seq(name), t_ns=now_ns
+        )
 
     def emit(self, batch: Batch, now_ns: int) -> list[Output]:
         """The messages of an analysed batch, published at ``now_ns``: Modes, Forecast

@@ -27,6 +27,7 @@ import numpy as np
 
 from afm_core import keys
 from afm_core import messages as m
+from afm_core.pipeline import RECORDER
 
 REALTIME_SPS = 250e6
 INSTRUMENT = "bench"
@@ -118,7 +119,7 @@ def recorder_rate(directory: Path, seconds: float, chunk: int) -> dict:
     cmd = [
         sys.executable,
         "-m",
-        "services.recorder",
+        RECORDER.module,
         "--out",
         str(out),
         "-i",

@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 from afm_core import keys
 from afm_core import messages as m
+from afm_core.pipeline import Stage
 from afm_core.transport import (
     DEFAULT_ENDPOINT,
     EPHEMERAL_ENDPOINT,
@@ -141,6 +142,16 @@ def transport_config(args: argparse.Namespace, hub: bool = False) -> TransportCo
         multicast_scouting=args.multicast,
         shm_pool_mib=args.shm_mib,
     )
+
+
+def stage_command(
+    stage: Stage, endpoint: str, *flags: str, log_level: str = "WARNING"
+) -> list[str]:
+    """The command line of a pipeline stage's process on a plain loopback network: the
+    hub stage listens on ``endpoint``, the others connect to it (the benchmarks' and the
+    tests' graph; ``afm up`` adds security and its own flags)."""
+    join = ["-l" if stage.hub else "-e", endpoint]
+    return [sys.executable, "-m", stage.module, *join, *flags, "--log-level", log_level]
 
 
 def service_cli(

@@ -87,36 +87,13 @@ def stream_commands(
 ) -> dict[str, list[str]]:
     """Command lines of an idle fpga_sim listening on ``endpoint`` and a featurizer
     connected to it: the two-process stream of the benchmark and the tests."""
-    import sys
+    from afm_core.pipeline import FEATURIZER, FPGA_SIM
+    from services._runner import stage_command
 
+    flags = ["--idle", "--pace", pace, "--repeats", "1", "-q", "--chunk", str(chunk), *sweep]
     return {
-        "fpga_sim": [
-            sys.executable,
-            "-m",
-            "services.fpga_sim",
-            "-l",
-            endpoint,
-            "--idle",
-            "--pace",
-            pace,
-            "--repeats",
-            "1",
-            "-q",
-            "--chunk",
-            str(chunk),
-            "--log-level",
-            "WARNING",
-            *sweep,
-        ],
-        "featurizer": [
-            sys.executable,
-            "-m",
-            "services.featurizer",
-            "-e",
-            endpoint,
-            "--log-level",
-            "WARNING",
-        ],
+        FPGA_SIM.name: stage_command(FPGA_SIM, endpoint, *flags),
+        FEATURIZER.name: stage_command(FEATURIZER, endpoint),
     }
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import threading
 import time
 
@@ -25,7 +24,9 @@ import numpy as np
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.about import machine
+from afm_core.pipeline import FEATURIZER, FPGA_SIM, INFERENCE
 from afm_core.transport import Session, TransportConfig, free_endpoint
+from services._runner import stage_command
 
 REALTIME_SPS = 250e6
 F0_HZ = 166e3
@@ -43,36 +44,30 @@ def commands(
     branch lasting ``seconds``), featurizer and inference, all on ``ep``."""
     steps = 20  # 164.3 .. 176.3 kHz in 600 Hz steps, each way: the onset and the jump
     dwell = seconds / (2 * steps)
-    py = [sys.executable, "-m"]
-    quiet = ["--log-level", "WARNING"]
+    sweep = [
+        "--idle",
+        "--pace",
+        "realtime",
+        "--repeats",
+        "1",
+        "-q",
+        "--chunk",
+        str(chunk),
+        "--sample-rate",
+        str(sample_rate_hz),
+        "--start-hz",
+        "164300",
+        "--stop-hz",
+        "176300",
+        "--step-hz",
+        "600",
+        "--dwell",
+        str(dwell),
+    ]
     return {
-        "fpga_sim": [
-            *py,
-            "services.fpga_sim",
-            "-l",
-            ep,
-            "--idle",
-            "--pace",
-            "realtime",
-            "--repeats",
-            "1",
-            "-q",
-            "--chunk",
-            str(chunk),
-            "--sample-rate",
-            str(sample_rate_hz),
-            "--start-hz",
-            "164300",
-            "--stop-hz",
-            "176300",
-            "--step-hz",
-            "600",
-            "--dwell",
-            str(dwell),
-            *quiet,
-        ],
-        "featurizer": [*py, "services.featurizer", "-e", ep, "--thin", str(thin), *quiet],
-        "inference": [*py, "services.inference", "-e", ep, *inference, *quiet],
+        FPGA_SIM.name: stage_command(FPGA_SIM, ep, *sweep),
+        FEATURIZER.name: stage_command(FEATURIZER, ep, "--thin", str(thin)),
+        INFERENCE.name: stage_command(INFERENCE, ep, *inference),
     }
 
 
@@ -285,7 +280,8 @@ def bench_pipeline(
         # where the inference's time went, per batch
         "inference_batches": batches,
         "inference_windows_per_batch": round(analysed / batches, 2),
-        "inference_model_ms_per_batch": round(i.get("model_us", 0) / 1e3 / batches, 3),
+        # poll: the model call and the messages made of it (services/_node.py)
+        "inference_model_ms_per_batch": round(i.get("poll_us", 0) / 1e3 / batches, 3),
         "inference_publish_ms_per_batch": round(i.get("publish_us", 0) / 1e3 / batches, 3),
         "featurizer_process_ms_per_chunk": round(
             z.get("process_us", 0) / 1e3 / max(z.get("chunks_in", 1), 1), 3

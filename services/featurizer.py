@@ -1,4 +1,5 @@
-"""featurizer: raw chunks in; per-period scalars and thinned period windows out.
+"""featurizer: raw chunks in; per-period scalars and thinned period windows out (the
+stage afm_core.pipeline.FEATURIZER, run by services/_node.py).
 
 python -m services.featurizer --help     (or: afm featurizer --help)
 """
@@ -8,14 +9,12 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import time
 
-from afm_core import keys
-from afm_core import messages as m
 from afm_core.features.node import FeaturizerConfig, FeaturizerNode
 from afm_core.model.shipped import default_points
+from afm_core.pipeline import FEATURIZER
 from afm_core.transport import Session, TransportConfig
-from services._resume import ResumeFile
+from services._node import serve
 from services._runner import (
     RejectLog,
     StatusBeat,
@@ -26,42 +25,7 @@ from services._runner import (
 from services._settings import add_settings, settings_of
 
 log = logging.getLogger("afm.featurizer")
-SERVICE = "featurizer"
-
-
-def serve(
-    node: FeaturizerNode, session: Session, instrument: str, stopper: Stopper, inbox_size: int = 16
-) -> int:
-    pubs = {
-        name: session.publisher(keys.key(instrument, name)) for name in (keys.PERIODS, keys.WINDOWS)
-    }
-    session.subscribe(
-        keys.key(instrument, keys.RUN_START), lambda key, payload: announce(node, payload)
-    )
-    inbox = session.inbox(keys.key(instrument, keys.RAW), maxsize=inbox_size)
-    resume = ResumeFile(instrument, SERVICE)
-    node.resumed = resume.load()
-    while not stopper.stopped:
-        item = inbox.get(timeout=0.2)
-        node.counters["raw_via_shm"] = inbox.via_shm
-        resume.save(node.position())
-        if item is None:
-            continue
-        t0 = time.perf_counter()
-        outputs = node.process_payload(item[1], time.time_ns())
-        t1 = time.perf_counter()
-        for name, msg, arrays in outputs:
-            pubs[name].put(m.encode(msg, arrays))
-        node.counters["process_us"] += int(1e6 * (t1 - t0))
-        node.counters["publish_us"] += int(1e6 * (time.perf_counter() - t1))
-    resume.save(node.position(), force=True)
-    return 0
-
-
-def announce(node: FeaturizerNode, payload: bytes) -> None:
-    """Zenoh's thread: a run/start heard (its chunks are followed at once)."""
-    if not node.runs.announce_payload(payload):
-        node.counters["rejected_run_start"] += 1
+SERVICE = FEATURIZER.name
 
 
 def main(config: FeaturizerConfig, instrument: str, transport: TransportConfig) -> int:
@@ -70,15 +34,11 @@ def main(config: FeaturizerConfig, instrument: str, transport: TransportConfig) 
     with (
         Session(transport) as session,
         StatusBeat(
-            session,
-            instrument,
-            SERVICE,
-            lambda: node.counters,
-            lambda: "running",
-            lambda: node.run_id,
+            session, instrument, SERVICE, lambda: node.counters, node.state, lambda: node.run_id
         ),
     ):
-        return serve(node, session, instrument, stopper)
+        # raw through Zenoh's own channel: no Python on its receive thread (the module)
+        return serve(node, session, instrument, stopper, intake="fifo", depth=16)
 
 
 #: flags whose field name reads badly on a command line

@@ -1,4 +1,5 @@
-"""inference: period windows in; forecasts, mode flags and debounced alerts out.
+"""inference: period windows in; forecasts, mode flags and debounced alerts out (the
+stage afm_core.pipeline.INFERENCE, run by services/_node.py).
 
 python -m services.inference --help     (or: afm inference --help)
 """
@@ -9,17 +10,15 @@ import argparse
 import logging
 import os
 import sys
-import threading
 import time
-from collections import deque
 
 import torch
 
 from afm_core import keys
-from afm_core import messages as m
 from afm_core.inference import InferenceConfig, InferenceNode
+from afm_core.pipeline import INFERENCE
 from afm_core.transport import Session, TransportConfig
-from services._resume import ResumeFile
+from services._node import serve
 from services._runner import (
     RejectLog,
     StatusBeat,
@@ -30,98 +29,7 @@ from services._runner import (
 from services._settings import add_settings, settings_of
 
 log = logging.getLogger("afm.inference")
-SERVICE = "inference"
-
-
-class Receiver:
-    """Windows payloads as they arrive, taken from Zenoh's thread at once into a deque
-    (so the featurizer never waits on us: overload is the node's queue to handle, by
-    dropping its oldest windows), and a wake-up for the loop."""
-
-    def __init__(self, cap: int = 65536) -> None:
-        self._q: deque[tuple[bytes, int]] = deque()
-        self._cap = cap
-        self.overflow = 0
-        self.event = threading.Event()
-
-    def on_sample(self, key: str, payload: bytes) -> None:
-        if len(self._q) >= self._cap:  # far beyond the node's queue: the oldest go
-            self._q.popleft()
-            self.overflow += 1
-        self._q.append((payload, time.time_ns()))
-        self.event.set()
-
-    def drain(self) -> list[tuple[bytes, int]]:
-        self.event.clear()
-        out = []
-        while self._q:
-            out.append(self._q.popleft())
-        return out
-
-
-def serve(
-    node: InferenceNode,
-    session: Session,
-    instrument: str,
-    stopper: Stopper,
-    slow_ms: float = 0.0,
-) -> int:
-    pubs = {
-        name: session.publisher(keys.key(instrument, name))
-        for name in (keys.PRED, keys.MODES, keys.ALERTS)
-    }
-    rx = Receiver()
-    resume = ResumeFile(instrument, SERVICE)
-    node.resumed = resume.load()
-
-    def announce(key: str, payload: bytes) -> None:  # Zenoh's thread: a run/start heard
-        if not node.runs.announce_payload(payload):
-            node.counters["rejected_run_start"] += 1
-
-    session.subscribe(keys.key(instrument, keys.RUN_START), announce)
-    session.subscribe(keys.key(instrument, keys.WINDOWS), rx.on_sample)
-
-    def publish(outputs) -> None:
-        for name, msg, arrays in outputs:
-            pubs[name].put(m.encode(msg, arrays or None))
-            if name == keys.ALERTS:
-                log.info(
-                    "mode %d %s at %.0f Hz (%s)",
-                    msg.mode,
-                    msg.transition,
-                    msg.drive_frequency_hz,
-                    msg.cause,
-                )
-
-    while not stopper.stopped:
-        wait = node.wait_s(time.time_ns())
-        rx.event.wait(0.2 if wait is None else min(wait, 0.2))
-        for payload, t_ns in rx.drain():
-            publish(node.ingest(payload, t_ns))
-        node.counters["receiver_overflow"] = rx.overflow
-        resume.save(node.position())
-        if node.due(time.time_ns()):
-            t0 = time.perf_counter()
-            batch = node.analyse()
-            if slow_ms:
-                time.sleep(slow_ms / 1e3)  # fault injection: a model this much slower
-            t1 = time.perf_counter()
-            if batch is not None:
-                publish(node.emit(batch, time.time_ns()))
-            node.counters["model_us"] += int(1e6 * (t1 - t0))
-            node.counters["publish_us"] += int(1e6 * (time.perf_counter() - t1))
-    publish(node.close(time.time_ns()))
-    resume.save(node.position(), force=True)
-    return 0
-
-
-def state(node: InferenceNode) -> str:
-    """What status says. Windows the model cannot read are the network's input, never
-    this service's configuration: they are refused and counted (``rejected_model_mismatch``)
-    and the service waits for windows it can read; status says why nothing is analysed."""
-    if node.mismatch and not node.counters["windows_analysed"]:
-        return f"waiting: every windows message refused ({node.mismatch})"
-    return "running"
+SERVICE = INFERENCE.name
 
 
 def main(
@@ -142,6 +50,12 @@ def main(
         print(f"inference: error: cannot use the model: {exc}", file=sys.stderr)
         return 2
     log.info("model ready: %s", node.describe())
+
+    def stamp() -> int:  # the time outputs are stamped with, after the model's work
+        if slow_ms:
+            time.sleep(slow_ms / 1e3)  # fault injection: a model this much slower
+        return time.time_ns()
+
     with (
         Session(transport) as session,
         StatusBeat(
@@ -149,12 +63,25 @@ def main(
             instrument,
             SERVICE,
             lambda: node.counters,
-            lambda: state(node),
+            node.state,
             lambda: node.run_id,
             gauges=node.gauges,
         ),
     ):
-        return serve(node, session, instrument, stopper, slow_ms)
+        # windows through a deque that never waits: the featurizer never waits on us
+        return serve(node, session, instrument, stopper, "queue", 65536, stamp, on_output=log_alert)
+
+
+def log_alert(out) -> None:
+    name, msg, _ = out
+    if name == keys.ALERTS:
+        log.info(
+            "mode %d %s at %.0f Hz (%s)",
+            msg.mode,
+            msg.transition,
+            msg.drive_frequency_hz,
+            msg.cause,
+        )
 
 
 #: flags whose field name reads badly on a command line

@@ -30,8 +30,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from afm_core import keys
+from afm_core import keys, pipeline
 from afm_core import messages as m
+from afm_core.pipeline import Stage
 from afm_core.security import SecureDir, init_secure_dir
 from afm_core.sim.params import PRESETS
 from afm_core.transport import DEFAULT_PORT, Session, TransportConfig, port_holder, port_in_use
@@ -150,17 +151,17 @@ def secure_client(args: argparse.Namespace) -> tuple[str, str]:
     return f"tls/localhost:{args.port}", str(cfg)
 
 
-def service(args: argparse.Namespace, module: str, *flags: str, hub: bool = False) -> list[str]:
-    """A child's command line: how it joins the network (plain: peers on loopback,
-    fpga_sim, the ``hub``, listening on ``--port``; ``--secure``: clients of the router
-    over TLS), then ``flags``, the instrument and the log level."""
+def service(args: argparse.Namespace, stage: Stage, *flags: str) -> list[str]:
+    """A stage's command line: its process (``stage.module``), how it joins the network
+    (plain: peers on loopback, the ``hub`` stage listening on ``--port``; ``--secure``:
+    clients of the router over TLS), then ``flags``, the instrument and the log level."""
     if args.secure:
         endpoint, cfg = secure_client(args)
         join = ["-m", "client", "-e", endpoint, "-c", cfg]
     else:
-        join = ["-l" if hub else "-e", f"tcp/127.0.0.1:{args.port}"]
+        join = ["-l" if stage.hub else "-e", f"tcp/127.0.0.1:{args.port}"]
     common = ["--shm-mib", str(args.shm_mib), "-i", args.instrument, "--log-level", args.log_level]
-    return [sys.executable, "-m", f"services.{module}", *join, *flags, *common]
+    return [sys.executable, "-m", stage.module, *join, *flags, *common]
 
 
 def own_transport(args: argparse.Namespace) -> TransportConfig:
@@ -171,38 +172,61 @@ def own_transport(args: argparse.Namespace) -> TransportConfig:
     return TransportConfig(connect=[f"tcp/127.0.0.1:{args.port}"], listen=["tcp/127.0.0.1:0"])
 
 
+def stage_flags(args: argparse.Namespace) -> dict[str, list[str]]:
+    """What ``afm up``'s own flags say to each stage it may start."""
+    fpga = ["--pace", args.pace, "-q", "--preset", args.preset]
+    if args.y is not None:
+        fpga += ["--y", str(args.y)]
+    return {
+        pipeline.FPGA_SIM.name: fpga,
+        pipeline.INFERENCE.name: ["--model", args.model] if args.model else [],
+        pipeline.RECORDER.name: ["--out", args.record or "", "--raw", args.record_raw],
+        pipeline.FOXGLOVE.name: ["--port", str(args.foxglove_port)],
+    }
+
+
+def wanted(args: argparse.Namespace) -> list[Stage]:
+    """The stages this ``afm up`` runs: the chain (inference when a model is there or
+    given, unless --no-inference), and the observers asked for (--record, --foxglove)."""
+    stages = [pipeline.FPGA_SIM, pipeline.FEATURIZER]
+    if args.model or (not args.no_inference and default_model_exists()):
+        stages.append(pipeline.INFERENCE)
+    elif not args.no_inference:
+        log.warning("no shipped model in this installation: inference not started (--model)")
+    if args.record:
+        stages.append(pipeline.RECORDER)
+    if args.foxglove:
+        stages.append(pipeline.FOXGLOVE)
+    return stages
+
+
 def children(args: argparse.Namespace) -> list[Child]:
     """Every child, in the order they start (and stop in reverse): the router of
     ``--secure`` (the others are its clients), the recorder (it records the others' whole
-    lives), fpga_sim, featurizer, inference."""
+    lives), then the chain from its source (afm_core.pipeline), the viewer last."""
     kids = []
     if args.secure:
         cfg = str(SecureDir(Path(args.secure)).router_config)
         router = ["-m", "services.router", "-l", f"tls/127.0.0.1:{args.port}", "-c", cfg]
         common = ["-i", args.instrument, "--log-level", args.log_level]
         kids.append(Child("router", [sys.executable, *router, *common]))
-    if args.record:
-        rec = service(args, "recorder", "--out", args.record, "--raw", args.record_raw)
-        kids.append(Child("recorder", rec))
-    fpga = ["--pace", args.pace, "-q", "--preset", args.preset]
-    if args.y is not None:
-        fpga += ["--y", str(args.y)]
-    fpga_sim = Child("fpga_sim", [])
-    kids.append(fpga_sim)
-    kids.append(Child("featurizer", service(args, "featurizer")))
-    if args.model or (not args.no_inference and default_model_exists()):
-        model = ["--model", args.model] if args.model else []
-        kids.append(Child("inference", service(args, "inference", *model)))
-    elif not args.no_inference:
-        log.warning("no shipped model in this installation: inference not started (--model)")
-    if args.foxglove:
-        kids.append(Child("foxglove", service(args, "foxglove", "--port", str(args.foxglove_port))))
-    # the first run starts once every consumer listens: none misses its start (a viewer
-    # never holds the run back)
-    for kid in kids:
-        if kid.name not in ("router", "fpga_sim", "foxglove"):
-            fpga += ["--wait-for", kid.name]
-    fpga_sim.argv = service(args, "fpga_sim", *fpga, hub=True)
+    stages = wanted(args)
+    order = [s for s in stages if s is pipeline.RECORDER]
+    order += [s for s in stages if s is not pipeline.RECORDER and s is not pipeline.FOXGLOVE]
+    order += [s for s in stages if s is pipeline.FOXGLOVE]
+    flags = stage_flags(args)
+    # the first run starts once every consumer of the chain listens: none misses its
+    # start (a viewer never holds the run back)
+    source = next(s for s in order if s.hub)
+    waits = [
+        f
+        for s in order
+        if s is not source and s is not pipeline.FOXGLOVE
+        for f in ("--wait-for", s.name)
+    ]
+    for stage in order:
+        extra = [*flags.get(stage.name, []), *(waits if stage is source else [])]
+        kids.append(Child(stage.name, service(args, stage, *extra)))
     return kids
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import uuid
-from collections import Counter
 from collections.abc import Callable
 from typing import Annotated
 
@@ -40,9 +39,9 @@ from afm_core.features.kernels import (
     upward_crossings,
 )
 from afm_core.features.ring import RingBuffer, RingOverflowError
-from afm_core.streams import Position, Resync, RunGate, jump_limit, missed_before
-
-Output = tuple[str, m.Message, dict[str, np.ndarray]]
+from afm_core.node import Node, Output
+from afm_core.pipeline import FEATURIZER
+from afm_core.streams import Position, Resync, jump_limit
 
 
 class FeaturizerConfig(BaseModel):
@@ -70,8 +69,11 @@ class FeaturizerConfig(BaseModel):
     ] = 0.1
 
 
-class FeaturizerNode:
-    """``process(payload, t_ns) -> list[(key name, message, arrays)]``; counts in ``counters``."""
+class FeaturizerNode(Node):
+    """The featurizer stage (:data:`afm_core.pipeline.FEATURIZER`): raw chunks in
+    (``process``, or ``process_payload`` for one raw payload), periods and windows out."""
+
+    STAGE = FEATURIZER
 
     def __init__(
         self,
@@ -79,25 +81,17 @@ class FeaturizerNode:
         on_reject: Callable[[str, str], None] | None = None,
         producer: str | None = None,
     ) -> None:
+        super().__init__(on_reject)
         self.config = c = config or FeaturizerConfig()
         #: this node's name in its messages: a consumer tells a restarted featurizer
         #: (whose seq and periods count from 0 again) from loss by it
         self.producer = producer if producer is not None else uuid.uuid4().hex[:12]
-        self.counters: Counter[str] = Counter()
-        self.on_reject = on_reject or (lambda reason, detail: None)
         self.ring = RingBuffer(c.capacity, dtype=np.int16)  # ADC counts
         self._scale = 1.0  # nm per count of this run
         self.deriv = Derivative(c.savgol_window, c.savgol_order)
         self._basis = harmonic_basis(c.n_bins, c.harmonic_orders)
         self._describe = self.deriv.describe()
         self._margin = self.deriv.half + 3
-        self._run: str | None = None
-        self._seq_out = {keys.PERIODS: 0, keys.WINDOWS: 0}
-        #: where a predecessor of this node stopped (the service hands it over at start):
-        #: a restart mid-run counts as missed what came after it, not the whole run
-        self.resumed: Position | None = None
-        #: the run followed; the service announces each run/start it hears
-        self.runs = RunGate()
         self._restart_state()
 
     # --- state -------------------------------------------------------------------
@@ -118,56 +112,53 @@ class FeaturizerNode:
         self._run = run_id
         self._restart_state()
         self._period = 0  # index of the period that the first pending boundary starts
-        self._seq_out = {keys.PERIODS: 0, keys.WINDOWS: 0}
+        self.restart_seqs()
 
     def _restart_buffer(self, at: int) -> None:
         self.ring.reset(at)
         self._bounds = []
         self._armed = False
 
-    def _reject(self, reason: str, detail: str) -> list[Output]:
-        self.counters["rejected"] += 1
-        self.counters[f"rejected_{reason}"] += 1
-        self.on_reject(reason, detail)
-        return []
-
     # --- entry points ------------------------------------------------------------
+    def take(self, name: str, payload: bytes, now_ns: int) -> list[Output]:
+        if name != keys.RAW:
+            raise ValueError(f"the featurizer reads raw, not {name}")
+        return self.process_payload(payload, now_ns)
+
     def process_payload(self, payload: bytes, t_ns: int) -> list[Output]:
         """Decode and process one raw payload; malformed ones are counted, never raised."""
         self.counters["chunks_in"] += 1
         try:
             d = m.decode(payload, expect=m.RawChunk)
         except m.MessageError as exc:
-            return self._reject(exc.reason, str(exc))
-        return self.process(d.msg, d.arrays["samples"], t_ns)
+            return self.reject(exc.reason, str(exc))
+        return self.process_chunk(d.msg, d.arrays["samples"], t_ns)
 
-    def process(self, chunk: m.RawChunk, samples: np.ndarray, t_ns: int) -> list[Output]:
+    def process_chunk(self, chunk: m.RawChunk, samples: np.ndarray, t_ns: int) -> list[Output]:
         c = self.config
         if not self.runs.admit(chunk.run_id, chunk.seq):
-            return self._reject(
+            return self.reject(
                 "other_run",
                 f"a chunk of run {chunk.run_id!r} while {self._run!r} runs, and no run/start of it",
             )
         if chunk.run_id != self._run:
             self._new_run(chunk.run_id)
+            since = self.joined(chunk.run_id, chunk.seq, "chunks")
             if chunk.seq > 0:  # a run under way: this node started (or restarted) mid-run
-                missed, since = missed_before(self.resumed, chunk.run_id, chunk.seq)
-                self.counters["chunks_before_join"] += missed
                 self.counters["samples_before_join"] += max(chunk.first_sample - since, 0)
-            self.resumed = None  # it speaks of one run only
         calib = (chunk.volts_per_lsb, chunk.nm_per_volt)
         refused = self._refuse(chunk, calib, t_ns)
         if refused is not None:
             if not self._resync.offer(chunk.seq, (chunk.sample_rate_hz, calib)):
-                return self._reject(*refused)
+                return self.reject(*refused)
             self.counters["resyncs"] += 1  # a stream that kept coming: it is this run's now
             self._last_seq = self._expect_sample = self._rate = self._calib = None
         self._resync.clear()
         if chunk.n_samples > c.capacity - 4 * self._margin - 4096:
-            return self._reject("too_large", f"{chunk.n_samples} samples, capacity {c.capacity}")
+            return self.reject("too_large", f"{chunk.n_samples} samples, capacity {c.capacity}")
         length = chunk.sample_rate_hz / chunk.drive_frequency_hz  # samples a period
         if chunk.drive_phase_rad is not None and not 2 <= length < math.inf:
-            return self._reject(
+            return self.reject(
                 "bad_frequency", f"{chunk.drive_frequency_hz} Hz: {length} samples a period"
             )
         cut = "zero_crossing" if chunk.drive_phase_rad is None else "drive_phase"
@@ -191,11 +182,11 @@ class FeaturizerNode:
         try:
             room = self.ring.reserve(chunk.n_samples)
         except RingOverflowError as exc:  # unreachable given the size check; kept honest
-            return self._reject("too_large", str(exc))
+            return self.reject("too_large", str(exc))
         limit = 2 ** (chunk.adc_bits - 1)
         lo, hi = copy_counts(samples, room)
         if lo < -limit or hi >= limit:  # nothing committed: the next chunk finds a gap
-            return self._reject(
+            return self.reject(
                 "out_of_range", f"counts {lo}..{hi} beyond +-{limit} ({chunk.adc_bits} bits)"
             )
         self.ring.commit(chunk.n_samples)
@@ -342,21 +333,15 @@ class FeaturizerNode:
 
     def _envelope(self, chunk: m.RawChunk, name: str, t_ns: int) -> dict:
         """The fields an output shares with the chunk it came from, and its own seq."""
-        seq = self._seq_out[name]
-        self._seq_out[name] = seq + 1
         return dict(
             instrument=chunk.instrument,
             run_id=chunk.run_id,
-            seq=seq,
+            seq=self.next_seq(name),
             t_ns=t_ns,
             source_seq=chunk.seq,
             source_t_ns=chunk.t_ns,
             producer=self.producer,
         )
-
-    @property
-    def run_id(self) -> str:
-        return self._run or ""
 
     def position(self) -> Position | None:
         """The last chunk accepted, for a successor (None before any)."""

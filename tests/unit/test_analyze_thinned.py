@@ -41,7 +41,7 @@ def record(path, plan, table, model_path, raw: str) -> None:
                 continue
             if msg.seq % every == 0:
                 put([(name, msg, arrays)])
-            for out in feat.process(msg, arrays["samples"], t_ns):
+            for out in feat.process_chunk(msg, arrays["samples"], t_ns):
                 put([out])
                 if out[0] == keys.WINDOWS:
                     put(node.process_payload(bytes(m.encode(out[1], out[2])), t_ns))

@@ -8,11 +8,13 @@ from pathlib import Path
 
 import pytest
 
+from afm_core import pipeline
 from services import router
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = ROOT / "docker" / "compose.yaml"
-APP_SERVICES = {"fpga_sim", "featurizer", "inference", "recorder"}
+#: what compose runs: the pipeline's chain and its recorder (afm_core.pipeline)
+APP_SERVICES = {s.name for s in (*pipeline.CHAIN, pipeline.RECORDER)}
 
 
 def compose() -> dict:
@@ -50,11 +52,14 @@ def test_every_service_is_a_client_of_the_router_with_an_explicit_endpoint() -> 
     assert out and rec["volumes"][0].split(":")[0] in doc["volumes"]
 
 
-def test_compose_commands_are_real_afm_commands() -> None:
+def test_compose_runs_each_stage_with_its_own_command() -> None:
+    """Each compose service is a stage of the pipeline, run by that stage's afm command."""
     from services.cli import SERVICES
 
     for name in APP_SERVICES:
-        assert compose()["services"][name]["command"][0] in SERVICES, name
+        stage = pipeline.BY_NAME[name]
+        command = compose()["services"][name]["command"][0]
+        assert command == stage.command and SERVICES[command][0] == stage.module, name
 
 
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")

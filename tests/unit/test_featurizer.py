@@ -105,7 +105,7 @@ def test_harmonic_amplitudes_of_a_known_signal() -> None:
         sweep_step=0,
     )
     counts = np.round(u / lsb).astype(np.int16)
-    outs = FeaturizerNode().process(chunk, counts, 0)
+    outs = FeaturizerNode().process_chunk(chunk, counts, 0)
     harm = outs[0][2]["harmonics_nm"]
     for j, k in enumerate([1, 2, 6, 17]):
         # quantisation (0.0024 nm) bounds what the smallest harmonic can be measured to

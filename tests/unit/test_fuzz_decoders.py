@@ -712,9 +712,10 @@ class _Session:
 @fuzz(25)
 @given(st.lists(st.just("good") | raw_garbage, min_size=1, max_size=10))
 def test_featurizer_service_loop_publishes_only_whole_frames(events) -> None:
-    """services.featurizer.serve takes garbage between good chunks without ending; it
-    publishes exactly the node's outputs, each a frame the codec takes back."""
-    from services.featurizer import serve
+    """The featurizer's service loop (services._node.serve, fifo intake) takes garbage
+    between good chunks without ending; it publishes exactly the node's outputs, each a
+    frame the codec takes back."""
+    from services._node import serve
 
     payloads, k = [], 0
     for e in ["good", *events]:
@@ -723,7 +724,7 @@ def test_featurizer_service_loop_publishes_only_whole_frames(events) -> None:
     session = _Session(payloads)
     node = FeaturizerNode(FEAT)
     stop = _Stop(lambda: bool(session.inboxes) and not session.inboxes[0].items)
-    assert serve(node, session, "sim0", stop) == 0
+    assert serve(node, session, "sim0", stop, intake="fifo") == 0
     assert node.counters["chunks_in"] == len(payloads)
     assert node.counters["rejected"] == len(payloads) - k and node.counters["chunks_ok"] == k
     sent = {
@@ -930,9 +931,10 @@ def test_forecast_errors_of_huge_windows_are_numbers(tiny_model) -> None:
 @fuzz(8)
 @given(st.lists(st.just("good") | windows_garbage, min_size=1, max_size=8))
 def test_inference_service_loop_takes_garbage_and_goes_on(tiny_model, events) -> None:
-    """services.inference.serve ingests garbage between good windows, analyses every
-    good window and publishes only messages the codec takes back."""
-    from services.inference import serve
+    """The inference service loop (services._node.serve, queue intake) ingests garbage
+    between good windows, analyses every good window and publishes only messages the
+    codec takes back."""
+    from services._node import serve
 
     payloads, k = [], 0
     for e in ["good", *events]:
@@ -941,7 +943,7 @@ def test_inference_service_loop_takes_garbage_and_goes_on(tiny_model, events) ->
     node = InferenceNode(InferenceConfig(model_path=tiny_model, batch=4, batch_ms=0.0))
     session = _Session(payloads)
     stop = _Stop(lambda: node.counters["messages_in"] == len(payloads) and not node.queue)
-    assert serve(node, session, "sim0", stop) == 0
+    assert serve(node, session, "sim0", stop, intake="queue", depth=65536) == 0
     c = node.counters
     assert c["rejected"] == len(payloads) - k and c["windows_analysed"] == 2 * k
     modes = [m.decode(p, expect=m.Modes).msg for p in session.pubs["afm/sim0/modes"].sent]

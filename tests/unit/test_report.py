@@ -43,7 +43,7 @@ def write_run(path, plan, table, model_path=None, thin: int = 10) -> dict[str, i
             put([(name, msg, arrays)])
             if name != keys.RAW:
                 continue
-            for out in feat.process(msg, arrays["samples"], t_ns):
+            for out in feat.process_chunk(msg, arrays["samples"], t_ns):
                 put([out])
                 if node is not None and out[0] == keys.WINDOWS:
                     put(node.process_payload(bytes(m.encode(out[1], out[2])), t_ns))
