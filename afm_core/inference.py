@@ -495,6 +495,10 @@ class InferenceNode(Node):
         self.restart_seqs()
         return out
 
+    def queued(self) -> list[tuple[str, int]]:
+        """(run, period index) of every window waiting, oldest first."""
+        return [(w.run_id, w.period_index) for w in self.queue]
+
     # --- batching -------------------------------------------------------------------
     def due(self, now_ns: int) -> bool:
         """A batch is due: ``batch`` windows wait, or the oldest waited ``batch_ms``."""

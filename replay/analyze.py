@@ -80,7 +80,8 @@ TOPICS = [
 
 @dataclass
 class Flags:
-    """Per-window results of one stream of Modes messages, in arrival order."""
+    """Per-window results of one stream of Modes messages, in arrival order: the one
+    flattening of Modes (``afm analyze`` compares them, ``afm report`` draws them)."""
 
     run_id: list[str] = field(default_factory=list)
     period_index: list[int] = field(default_factory=list)
@@ -94,6 +95,7 @@ class Flags:
     )
     activation: dict[int, list[list[float]]] = field(default_factory=lambda: defaultdict(list))
     alert_source: dict[int, str] = field(default_factory=dict)
+    threshold: dict[int, dict[str, float]] = field(default_factory=dict)
     units: dict[int, list[int]] = field(default_factory=dict)
     batch_ends: list[tuple[str, int]] = field(default_factory=list)  # (run, last period)
     model: str = ""
@@ -112,6 +114,7 @@ class Flags:
                 self.active[mode][s] += a
             self.activation[mode] += f.activation
             self.alert_source[mode] = f.alert_source
+            self.threshold[mode] = f.threshold
             self.units[mode] = f.units
         self.model, self.rule = msg.model, msg.rule
 
@@ -246,7 +249,7 @@ class Analysis:
     def _infer(self, payload: bytes, now: int) -> None:
         node = self.inference
         if self._ends:
-            self._take(node.ingest(payload, now))
+            self._take(node.process(keys.WINDOWS, payload, now))
             self._live_batches(now)
             return
         # the partial batch that the live clock would have flushed by now
@@ -257,17 +260,16 @@ class Analysis:
     def _live_batches(self, now: int) -> None:
         """Analyse the queue in the live service's batches: each batch ends where a live
         Modes message ended (windows the live queue dropped join the next batch)."""
-        node, q = self.inference, self.inference.queue
-        while q and self._next_end < len(self._ends):
+        node = self.inference
+        while (q := node.queued()) and self._next_end < len(self._ends):
             run, last = self._ends[self._next_end]
-            if q[0].run_id != run or q[0].period_index > last:
+            if q[0][0] != run or q[0][1] > last:
                 self._next_end += 1  # a batch of windows this featurizer never cut
                 continue
-            if q[-1].run_id == run and q[-1].period_index < last:
+            if q[-1][0] == run and q[-1][1] < last:
                 return  # the rest of that batch is still to come
-            n = sum(1 for w in q if w.run_id == run and w.period_index <= last)
-            node.config = node.config.model_copy(update={"batch": n})
-            self._take(node.step(now))
+            n = sum(1 for r, p in q if r == run and p <= last)
+            self._take(node.step(now, size=n))
             self._next_end += 1
 
     def feed(self, rec: mcap_io.Record) -> None:
@@ -279,12 +281,12 @@ class Analysis:
             if not self.sample_rate_hz:
                 with contextlib.suppress(m.MessageError):  # the featurizer counts it
                     self.sample_rate_hz = m.decode(rec.data, expect=m.RawChunk).msg.sample_rate_hz
-            for out_name, msg, arrays in self.featurizer.process_payload(rec.data, now):
+            for out_name, msg, arrays in self.featurizer.process(name, rec.data, now):
                 if out_name == keys.WINDOWS:
                     self._windows(msg, arrays, now)
         elif name == keys.RUN_START:  # as the live services hear it: its run is followed
-            self.featurizer.runs.announce_payload(rec.data)
-            self.inference.runs.announce_payload(rec.data)
+            self.featurizer.process(name, rec.data, self._now)
+            self.inference.process(name, rec.data, self._now)
         elif name == keys.TRUTH:
             self.truth.append(m.decode(rec.data, expect=m.Truth).msg)
         elif name == keys.ALERTS:
@@ -308,8 +310,7 @@ class Analysis:
         node = self.inference
         now = self._now
         self._live_batches(now)
-        node.config = self.config
-        while node.queue:
+        while node.queued():
             self._take(node.step(now))
         self._take(node.close(now))
 

@@ -44,6 +44,7 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.config import UserError, output_folder
 from replay import mcap_io
+from replay.analyze import Flags
 
 #: at most this many periods are drawn in the frequency response (every k-th beyond)
 MAX_POINTS = 40_000
@@ -139,34 +140,30 @@ class WindowFlags:
 
 
 def window_flags(modes: list[m.Modes]) -> WindowFlags | None:
-    """The alert source's flags of each mode (``both``: qrnn and harmonic agree)."""
+    """The alert source's flags of each mode (``both``: qrnn and harmonic agree), from
+    the Modes flattened as ``afm analyze`` flattens them (``analyze.Flags``)."""
     if not modes:
         return None
-    flag, prob, thr, source, act, units = {}, {}, {}, {}, {}, {}
+    f = Flags()
+    for msg in modes:
+        f.add(msg)
+    flag, prob, thr, act = {}, {}, {}, {}
     for mode in (2, 3):
-        fs = [getattr(x, f"mode{mode}") for x in modes]
-        s = fs[-1].alert_source
+        s = f.alert_source[mode]
         names = ("qrnn", "harmonic") if s == "both" else (s,)
-        flag[mode] = np.array(
-            [all(f.active[n][i] for n in names) for f in fs for i in range(len(f.activation))],
-            bool,
-        )
-        prob[mode] = np.array(
-            [min(f.probability[n][i] for n in names) for f in fs for i in range(len(f.activation))]
-        )
-        thr[mode] = max(fs[-1].threshold[n] for n in names)
-        source[mode] = s
-        act[mode] = np.array([row for f in fs for row in f.activation], float)
-        units[mode] = fs[-1].units
+        flag[mode] = np.logical_and.reduce([np.array(f.active[mode][n], bool) for n in names])
+        prob[mode] = np.minimum.reduce([np.array(f.probability[mode][n], float) for n in names])
+        thr[mode] = max(f.threshold[mode][n] for n in names)
+        act[mode] = np.array(f.activation[mode], float)
     return WindowFlags(
-        np.array([p for x in modes for p in x.period_index], np.int64),
-        np.array([f for x in modes for f in x.drive_frequency_hz]),
+        np.array(f.period_index, np.int64),
+        np.array(f.drive_frequency_hz),
         flag,
         prob,
         thr,
-        source,
+        dict(f.alert_source),
         act,
-        units,
+        dict(f.units),
     )
 
 
