@@ -84,8 +84,8 @@ def _flag_kwargs(annotation: Any) -> dict[str, Any] | None:
         return {"choices": choices, "type": type(choices[0])}
     if origin in (list, tuple) and typing.get_args(tp):
         inner = typing.get_args(tp)[0]
-        if inner in (int, float, str):
-            return {"nargs": "+", "type": inner}
+        if inner in (int, float, str):  # --x a b, and --x a --x b: [a, b]
+            return {"nargs": "+", "type": inner, "action": "extend"}
         return None
     if tp in (int, float, str):
         return {"type": tp}
@@ -101,25 +101,28 @@ def add_settings(
     exclude: tuple[str, ...] = (),
     defaults: Mapping[str, Any] | None = None,
 ) -> None:
-    """A flag for every field of ``model`` (but ``exclude``, dotted paths), in a group
+    """A flag for every field of ``model`` (but ``exclude``: dotted paths, a nested
+    model's path excludes all its fields), in a group
     titled by ``section``; ``flags`` names a field's flag where its own name would read
     badly (``{"names": "--keys"}``); ``defaults`` are the service's own defaults."""
     flags, defaults = flags or {}, defaults or {}
     group = parser.add_argument_group(f"{section} settings (also [{section}] in --settings)")
     for path, annotation, info in _fields(model):
-        if path in exclude:
+        if any(path == e or path.startswith(e + ".") for e in exclude):
             continue
         kw = _flag_kwargs(annotation)
         if kw is None:
             continue
         name = flags.get(path, "--" + path.replace(".", "-").replace("_", "-"))
         default = _default(model, path, defaults)
-        shown = " ".join(map(str, default)) if isinstance(default, list | tuple) else default
+        shown = default
+        if isinstance(default, list | tuple):
+            shown = " ".join(map(str, default)) or "none"
         text = (info.description or path).rstrip(".")
         # None: the description says what its absence means
         help_text = (text if default is None else f"{text} (default: {shown})").replace("%", "%%")
         metavar = None
-        if "choices" not in kw and kw.get("action") is None:
+        if "choices" not in kw and kw.get("action") in (None, "extend"):
             metavar = path.rsplit(".", 1)[-1].upper()
         group.add_argument(
             name,
@@ -177,8 +180,11 @@ def settings_of(
     *,
     defaults: Mapping[str, Any] | None = None,
     env: Mapping[str, str] | None = None,
+    overrides: Mapping[str, Any] | None = None,
 ) -> BaseModel:
-    """The settings ``args`` give, layered as the module says (file, environment, flags)."""
+    """The settings ``args`` give, layered as the module says (file, environment, flags);
+    ``overrides`` (dotted paths) above all: what a service's own flags say of fields it
+    does not make flags of (the instrument of ``-i``, the simulator of ``--preset``)."""
     env = os.environ if env is None else env
     values: dict[str, Any] = {}
     for path, value in (defaults or {}).items():
@@ -199,6 +205,8 @@ def settings_of(
     for dest, value in vars(args).items():
         if dest.startswith(_DEST):
             _put(values, dest[len(_DEST) :], value)
+    for path, value in (overrides or {}).items():
+        _put(values, path, value)
     try:
         return model.model_validate(values)
     except ValidationError as exc:

@@ -43,6 +43,7 @@ from services._runner import (
     add_transport_args,
     service_cli,
 )
+from services._settings import add_settings, settings_of
 from services._sim_args import add_sim_params, progress_bars, sim_params
 
 log = logging.getLogger("afm.fpga_sim")
@@ -56,7 +57,14 @@ class FpgaSimSettings(BaseModel):
     sim: SimParams = Field(default_factory=lambda: preset("dataset1"))
     sweep: m.SweepPlan = m.SweepPlan()
     adc: AdcConfig = AdcConfig()
-    pace: Annotated[Literal["realtime", "max"], Field(description="Chunk pacing")] = "realtime"
+    pace: Annotated[
+        Literal["realtime", "max"],
+        Field(
+            description="realtime: an instrument's clock, which never waits (what a link "
+            "cannot take is dropped and counted); max: a test bench, as fast as the slowest "
+            "subscriber takes it, nothing lost"
+        ),
+    ] = "realtime"
     exit_when_done: Annotated[bool, Field(description="Exit after the sweep's repeats")] = False
     autostart: Annotated[bool, Field(description="Start a run at once")] = True
     drop_chunks: Annotated[
@@ -512,123 +520,53 @@ class FpgaSim:
         return 0
 
 
+#: flags whose field path reads badly on a command line (the sweep's and the ADC's
+#: fields are flags of their own names; the rest are --field-name)
+FLAGS = {
+    "sweep.start_hz": "--start-hz",
+    "sweep.stop_hz": "--stop-hz",
+    "sweep.step_hz": "--step-hz",
+    "sweep.dwell_s": "--dwell",
+    "sweep.direction": "--direction",
+    "sweep.repeats": "--repeats",
+    "adc.sample_rate_hz": "--sample-rate",
+    "adc.chunk_samples": "--chunk",
+    "adc.adc_bits": "--adc-bits",
+    "adc.full_scale_v": "--full-scale-v",
+    "adc.nm_per_volt": "--nm-per-volt",
+    "adc.snr_db": "--snr-db",
+    "adc.orbit_points": "--orbit-points",
+    "adc.seed": "--seed",
+    "drop_chunks": "--drop-chunk",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="afm fpga-sim",
         description="The simulated FPGA: 250 MS/s int16 deflection chunks of the three-mode "
-        "cantilever while the drive frequency sweeps forward and backward.",
+        "cantilever while the drive frequency sweeps forward and backward. --pace realtime "
+        "is an instrument's clock, which never waits (what a link cannot take is dropped "
+        "and counted); max is a test bench (as fast as the slowest subscriber, nothing "
+        "lost). --snr-db inf: no noise.",
     )
     add_sim_params(p, config_flag="--sim-config")
-    s = p.add_argument_group("sweep (Hz)")
-    d = m.SweepPlan()
-    s.add_argument("--start-hz", type=float, default=d.start_hz, help="default: %(default)s")
-    s.add_argument("--stop-hz", type=float, default=d.stop_hz, help="default: %(default)s")
-    s.add_argument("--step-hz", type=float, default=d.step_hz, help="default: %(default)s")
-    s.add_argument(
-        "--dwell", type=float, default=d.dwell_s, help="seconds a step (default: %(default)s)"
+    # the instrument is -i's, the simulator --preset's and --set's, autostart --idle's
+    add_settings(
+        p, FpgaSimSettings, SERVICE, flags=FLAGS, exclude=("instrument", "sim", "autostart")
     )
-    s.add_argument("--direction", choices=["forward", "backward", "both"], default=d.direction)
-    s.add_argument(
-        "--repeats", type=int, default=d.repeats, help="sweeps to run, 0 = forever (default)"
-    )
-    a = p.add_argument_group("acquisition")
-    da = AdcConfig()
-    a.add_argument(
-        "--sample-rate", type=float, default=da.sample_rate_hz, help="Hz (default: %(default)s)"
-    )
-    a.add_argument(
-        "--chunk", type=int, default=da.chunk_samples, help="samples a chunk (default: %(default)s)"
-    )
-    a.add_argument(
-        "--snr-db",
-        type=float,
-        default=da.snr_db,
-        help="photodetector noise, dB under a one-gap sine (default: %(default)s; inf: none)",
-    )
-    a.add_argument(
-        "--seed",
-        type=int,
-        default=da.seed,
-        help="noise seed of the first run, run k uses SEED + k (default: fresh each run; "
-        "the seed used is in the run's run/start config)",
-    )
-    a.add_argument(
-        "--fifo-chunks",
-        type=int,
-        default=FpgaSimSettings().fifo_chunks,
-        help="chunks the emulated DMA FIFO holds before it overruns (default: %(default)s)",
-    )
-    a.add_argument(
-        "--wait-for",
-        action="append",
-        default=[],
-        metavar="SERVICE",
-        help="before the first run, wait for SERVICE's status beat (repeatable; afm up "
-        "names its consumers) and a raw subscriber",
-    )
-    a.add_argument(
-        "--wait-s",
-        type=float,
-        default=FpgaSimSettings().wait_s,
-        metavar="SECONDS",
-        help="the longest that wait lasts (default: %(default)s)",
-    )
-    a.add_argument(
-        "--max-sweep-mib",
-        type=float,
-        default=FpgaSimSettings().max_sweep_mib,
-        metavar="MIB",
-        help="memory a sweep's orbits may hold; a sweep of more steps is refused before "
-        "any is computed (default: %(default)s)",
-    )
-    a.add_argument(
-        "--pace",
-        choices=["realtime", "max"],
-        default="realtime",
-        help="realtime (default: an instrument's clock, which never waits; what a link "
-        "cannot take is dropped and counted) or max (a test bench: as fast as the slowest "
-        "subscriber takes it, nothing lost)",
-    )
-    a.add_argument("--exit-when-done", action="store_true", help="exit after the repeats")
-    a.add_argument("--idle", action="store_true", help="wait for a start command")
-    a.add_argument(
-        "--drop-chunk",
-        type=int,
-        action="append",
-        default=[],
-        metavar="SEQ",
-        help="fault injection: do not publish raw chunk SEQ (repeatable)",
-    )
-    a.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    g = p.add_argument_group("the process")
+    g.add_argument("--idle", action="store_true", help="wait for a start command")
+    g.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     add_transport_args(p, hub=True)
     return p
 
 
 def settings_from_args(args: argparse.Namespace) -> FpgaSimSettings:
-    snr = None if args.snr_db is None or args.snr_db == float("inf") else args.snr_db
-    return FpgaSimSettings(
-        instrument=args.instrument,
-        sim=sim_params(args),
-        sweep=m.SweepPlan(
-            start_hz=args.start_hz,
-            stop_hz=args.stop_hz,
-            step_hz=args.step_hz,
-            dwell_s=args.dwell,
-            direction=args.direction,
-            repeats=args.repeats,
-        ),
-        adc=AdcConfig(
-            sample_rate_hz=args.sample_rate, chunk_samples=args.chunk, snr_db=snr, seed=args.seed
-        ),
-        pace=args.pace,
-        exit_when_done=args.exit_when_done,
-        autostart=not args.idle,
-        drop_chunks=args.drop_chunk,
-        fifo_chunks=args.fifo_chunks,
-        wait_for=args.wait_for,
-        wait_s=args.wait_s,
-        max_sweep_mib=args.max_sweep_mib,
-    )
+    own = {"instrument": args.instrument, "sim": sim_params(args)}
+    if args.idle:
+        own["autostart"] = False
+    return settings_of(args, FpgaSimSettings, SERVICE, overrides=own)
 
 
 #: the status key fpga_sim beats on while it computes its sweep's orbits, before it is

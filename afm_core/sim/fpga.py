@@ -30,7 +30,7 @@ from typing import Annotated
 
 import numba as nb
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from scipy.signal import resample
 
 from afm_core import keys
@@ -77,6 +77,11 @@ class AdcConfig(BaseModel):
             description="Noise seed of the first run (run k uses seed + k); null: fresh each run"
         ),
     ] = None
+
+    @field_validator("snr_db")
+    @classmethod
+    def _no_noise(cls, v: float | None) -> float | None:
+        return None if v == math.inf else v  # an infinite SNR: no noise at all
 
     @property
     def volts_per_lsb(self) -> float:
