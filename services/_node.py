@@ -117,7 +117,7 @@ def serve(
             if item is not None:
                 handle(*item, time.time_ns())
             timers()
-            resume.save(node.position())
+            resume.save(node.position)
     else:
         rx = Receiver(depth)
         for name in data:
@@ -129,7 +129,7 @@ def serve(
                 handle(*item)
             c["receiver_overflow"] = rx.overflow
             timers()
-            resume.save(node.position())
+            resume.save(node.position)
     publish(node.close(time.time_ns()))
-    resume.save(node.position(), force=True)
+    resume.save(node.position, force=True)
     return 0

@@ -19,6 +19,7 @@ import logging
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -39,8 +40,9 @@ def state_dir() -> Path:
 
 
 class ResumeFile:
-    """``load()`` once at start; ``save(position)`` as often as you like (it writes at
-    most every ``every_s``, or at once with ``force``)."""
+    """``load()`` once at start; ``save(position_of)`` as often as you like: it asks
+    ``position_of()`` and writes at most every ``every_s`` (or at once with ``force``),
+    so a loop that calls it at every chunk builds a Position once a second."""
 
     def __init__(self, instrument: str, service: str, every_s: float = 1.0) -> None:
         self.path = state_dir() / f"{instrument}.{service}.position.json"
@@ -58,11 +60,12 @@ class ResumeFile:
             log.warning("ignoring %s: %s", self.path, exc)
             return None
 
-    def save(self, position: Position | None, force: bool = False) -> None:
+    def save(self, position_of: Callable[[], Position | None], force: bool = False) -> None:
         now = time.monotonic()
-        if position is None or position == self._last:
-            return
         if not force and now - self._last_write < self.every_s:
+            return
+        position = position_of()
+        if position is None or position == self._last:
             return
         self._last_write, self._last = now, position
         try:

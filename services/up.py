@@ -402,21 +402,15 @@ def _state(st: m.Status) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    if port_in_use(args.port):
-        holder = port_holder(args.port)
-        print(
-            f"afm up: error: port {args.port} is in use" + (f" by {holder}" if holder else ""),
-            file=sys.stderr,
-        )
-        return 2
-    if args.foxglove and port_in_use(args.foxglove_port):  # its exit 2 would stop everything
-        holder = port_holder(args.foxglove_port)
-        print(
-            f"afm up: error: port {args.foxglove_port} (--foxglove) is in use"
-            + (f" by {holder}" if holder else ""),
-            file=sys.stderr,
-        )
-        return 2
+    taken = [(args.port, "")]
+    if args.foxglove:  # the viewer's exit 2 would stop everything: checked here too
+        taken.append((args.foxglove_port, " (--foxglove)"))
+    for port, what in taken:
+        if port_in_use(port):
+            holder = port_holder(port)
+            by = f" by {holder}" if holder else ""
+            print(f"afm up: error: port {port}{what} is in use{by}", file=sys.stderr)
+            return 2
     stopper = Stopper()
     kids = children(args)
     for k in kids:

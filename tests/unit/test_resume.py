@@ -12,11 +12,11 @@ def test_a_position_saved_is_the_one_loaded_and_garbage_is_ignored(tmp_path, mon
     f = ResumeFile("sim0", "featurizer", every_s=3600)
     assert f.load() is None  # nothing yet
     p = Position(run_id="r1", seq=41, next_sample=41 * 65536)
-    f.save(p)
+    f.save(lambda: p)
     assert ResumeFile("sim0", "featurizer").load() == p
-    f.save(p.model_copy(update={"seq": 42}))  # within every_s: not written
+    f.save(lambda: p.model_copy(update={"seq": 42}))  # within every_s: not written
     assert ResumeFile("sim0", "featurizer").load() == p
-    f.save(p.model_copy(update={"seq": 43}), force=True)  # a stop writes at once
+    f.save(lambda: p.model_copy(update={"seq": 43}), force=True)  # a stop writes at once
     assert ResumeFile("sim0", "featurizer").load().seq == 43
     assert (tmp_path / "state").stat().st_mode & 0o777 == 0o700
     f.path.write_text('{"run_id": "r1", "seq": -5}')
