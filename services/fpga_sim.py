@@ -33,7 +33,7 @@ from afm_core.sim.fpga import (
     SweepTable,
     build_table,
     check_sweep,
-    plan_omegas,
+    plan_steps,
 )
 from afm_core.sim.params import SimParams, preset
 from afm_core.transport import Session, TransportConfig
@@ -143,11 +143,10 @@ def compute_table(
     """The steady orbits of the settings' sweep (a progress bar on stderr unless
     ``quiet``, or ``progress`` called with 1 after every step); ValueError if some
     frequency has none (NaN orbits, whose Truth would end the service at its first tick)."""
-    s = settings.sweep
-    total = len(plan_omegas(settings.sim, s)) * (2 if s.direction == "both" else 1)
+    total = plan_steps(settings.sim, settings.sweep)
     table = build_table(
         settings.sim,
-        s,
+        settings.sweep,
         settings.adc.orbit_points,
         progress=progress or progress_bars(quiet)("steady orbits", total),
     )

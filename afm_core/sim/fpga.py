@@ -36,7 +36,7 @@ from scipy.signal import resample
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.sim.params import SimParams
-from afm_core.sim.sweep import SweepResult, run_sweep, sweep_omegas
+from afm_core.sim.sweep import SweepResult, run_sweep, sweep_count, sweep_omegas
 from afm_core.sim.truth import ModeRule
 
 NOISE_TABLE = 1 << 22
@@ -121,6 +121,15 @@ def plan_omegas(params: SimParams, plan: m.SweepPlan) -> np.ndarray:
     """The drive frequencies (Omega) of ``plan``, ascending, for these parameters' f0."""
     f0 = params.f0_hz
     return sweep_omegas(plan.start_hz / f0, plan.stop_hz / f0, plan.step_hz / f0)
+
+
+def plan_steps(params: SimParams, plan: m.SweepPlan) -> int:
+    """The steps of ``plan``, both directions counted: the one count of them (the check
+    before anything is computed, the orbits' progress, the table), made as
+    :func:`plan_omegas` makes its frequencies."""
+    f0 = params.f0_hz
+    n = sweep_count(plan.start_hz / f0, plan.stop_hz / f0, plan.step_hz / f0)
+    return n * (2 if plan.direction == "both" else 1)
 
 
 def build_table(
@@ -255,9 +264,8 @@ def check_sweep(params: SimParams, adc: AdcConfig, plan: m.SweepPlan, budget_byt
             )
     if plan.stop_hz <= plan.start_hz:
         raise ValueError(f"stop_hz = {plan.stop_hz:.6g}: must be above start_hz")
-    per_direction = math.floor((plan.stop_hz - plan.start_hz) / plan.step_hz + 1e-9) + 1
-    n = per_direction * (2 if plan.direction == "both" else 1)
-    repeat = n // per_direction
+    n = plan_steps(params, plan)
+    repeat = 2 if plan.direction == "both" else 1
     need = n * step_bytes(adc.orbit_points, 0)  # n may be 1e12: judge it before any loop
     if need <= budget_bytes:
         cycles = [cycle(fs / (float(o) * f0))[1] for o in plan_omegas(params, plan)]

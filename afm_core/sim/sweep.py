@@ -137,14 +137,19 @@ class SweepResult:
         return SimParams.model_validate_json(self.params_json)
 
 
-def sweep_omegas(start: float, stop: float, step: float) -> np.ndarray:
-    """Drive frequencies from start to stop inclusive (within rounding) at ``step``."""
+def sweep_count(start: float, stop: float, step: float) -> int:
+    """How many drive frequencies :func:`sweep_omegas` gives, without the array (a sweep
+    of 1e12 steps is judged before anything is allocated)."""
     if step <= 0:
         raise ValueError(f"step must be positive, got {step}")
     if stop <= start:
         raise ValueError(f"stop ({stop}) must be above start ({start})")
-    n = math.floor((stop - start) / step + 1e-9) + 1
-    return start + step * np.arange(n)
+    return math.floor((stop - start) / step + 1e-9) + 1
+
+
+def sweep_omegas(start: float, stop: float, step: float) -> np.ndarray:
+    """Drive frequencies from start to stop inclusive (within rounding) at ``step``."""
+    return start + step * np.arange(sweep_count(start, stop, step))
 
 
 def run_sweep(
