@@ -12,8 +12,9 @@ import pytest
 from afm_core import keys
 from afm_core.model.predictor import DEFAULT_MODEL
 from services.bench import stream_commands
+from tests.helpers import Tap
 from tests.integration.test_inference_chain import SWEEP, inference_cmd
-from tests.integration.test_record import RECORDER, Tap, _counter
+from tests.integration.test_record import RECORDER
 from tests.integration.test_stream import free_endpoint, start, stop
 
 
@@ -30,21 +31,20 @@ def record_live_run(directory, thin: int = 10) -> str:
     }
     tap = Tap(ep)
     try:
-        assert tap.wait_for(lambda t: all(t.status(s) for s in procs), 90), "not up"
-        tap.control("start")
-        raw, stop_key = keys.key("sim0", keys.RAW), keys.key("sim0", keys.RUN_STOP)
-        assert tap.wait_for(lambda t: t.by_key.get(stop_key), 60)
-        n_raw = len(tap.by_key[raw])
-        assert tap.wait_for(lambda t: _counter("featurizer", "chunks_ok")(t) == n_raw, 30)
+        tap.wait(lambda t: all(t.status(s) for s in procs), 90, "services up")
+        assert tap.control(command="start").ok
+        tap.wait(lambda t: t.count(keys.RUN_STOP), 60, "the run's stop")
+        n_raw = tap.count(keys.RAW)
+        tap.wait(lambda t: t.counter("featurizer", "chunks_ok") == n_raw, 30, f"{n_raw} chunks_ok")
 
         def drained(t: Tap) -> bool:
-            z, i = t.status("featurizer")["counters"], t.status("inference")["counters"]
+            z, i = t.status("featurizer").counters, t.status("inference").counters
             done = i.get("windows_analysed", 0) + i.get("dropped", 0)
             return done == z.get("windows_out", -1) > 0
 
-        assert tap.wait_for(drained, 60)
-        n_data = sum(len(v) for k, v in tap.by_key.items() if "/status/" not in k)
-        assert tap.wait_for(lambda t: _counter("recorder", "received")(t) >= n_data, 30)
+        tap.wait(drained, 60, "inference drained")
+        n_data = sum(tap.count(n) for n in tap.names() if not n.startswith("status/"))
+        tap.wait(lambda t: t.counter("recorder", "received") >= n_data, 30, f"{n_data} received")
         assert stop(procs["recorder"]) == 0
         out, _ = procs["recorder"].communicate()
         (path,) = json.loads(out.strip().splitlines()[-1])["paths"]

@@ -7,65 +7,24 @@ count); the recording stays valid; modes and alerts resume.
 
 from __future__ import annotations
 
+import itertools
 import os
 import signal
 import subprocess
 import sys
-import threading
 import time
-from collections import Counter
 
 import pytest
 
 from afm_core import keys
-from afm_core import messages as m
-from afm_core.transport import Session, TransportConfig, free_endpoint
-from tests.helpers import poll
-
-INSTRUMENT = "sim0"
+from afm_core.transport import free_endpoint
+from tests.helpers import Tap
 
 
-class Watch:
-    """The latest Status of each service, how often each restarted (its uptime went
-    back), and when windows, modes and alerts last arrived."""
-
-    def __init__(self, port: int) -> None:
-        self.session = Session(
-            TransportConfig(connect=[f"tcp/127.0.0.1:{port}"], listen=["tcp/127.0.0.1:0"])
-        )
-        self.lock = threading.RLock()  # predicates given to until() read through counter()
-        self.status: dict[str, m.Status] = {}
-        self.restarts: Counter[str] = Counter()
-        self.count: Counter[str] = Counter()
-        self.alerts: list[float] = []
-        for name in ("status/*", keys.WINDOWS, keys.MODES, keys.ALERTS):
-            self.session.subscribe(keys.key(INSTRUMENT, name), self._on)
-
-    def _on(self, key: str, payload: bytes) -> None:
-        name = keys.name_of(key)[1]
-        with self.lock:
-            self.count[name] += 1
-            if name == keys.ALERTS:
-                self.alerts.append(time.monotonic())
-            if not name.startswith("status/"):
-                return
-            st = m.decode(payload, expect=m.Status).msg
-            old = self.status.get(st.service)
-            if old is not None and st.uptime_s < old.uptime_s:
-                self.restarts[st.service] += 1
-            self.status[st.service] = st
-
-    def until(self, predicate, timeout: float, what: str) -> None:
-        if poll(lambda: predicate(self), timeout, 0.1, self.lock):
-            return
-        with self.lock:
-            seen = {s: (st.uptime_s, st.counters) for s, st in self.status.items()}
-        raise AssertionError(f"{what}: not within {timeout} s; seen {seen}, {self.count}")
-
-    def counter(self, service: str, name: str) -> int:
-        with self.lock:
-            st = self.status.get(service)
-            return st.counters.get(name, 0) if st else 0
+def restarts(w: Tap, service: str) -> int:
+    """How often ``service`` restarted: its uptime went back from one Status to the next."""
+    up = [d.msg.uptime_s for d in w.messages(f"status/{service}")]
+    return sum(later < earlier for earlier, later in itertools.pairwise(up))
 
 
 def pid_of(service: str, port: int) -> int:
@@ -94,32 +53,40 @@ def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
     services = ("recorder", "fpga_sim", "featurizer", "inference")
     watch = None
     try:
-        watch = Watch(port)
-        watch.until(lambda w: set(services) <= set(w.status), 180, "every service up")
-        watch.until(lambda w: w.count[keys.MODES] > 0, 120, "modes flowing")
+        # the latest Status of each service, and windows, modes and alerts as they arrive
+        watch = Tap(
+            f"tcp/127.0.0.1:{port}",
+            "status/*",
+            keys.WINDOWS,
+            keys.MODES,
+            keys.ALERTS,
+            latest_only=(keys.WINDOWS, keys.MODES),
+        )
+        watch.wait(lambda w: all(w.status(s) for s in services), 180, "every service up")
+        watch.wait(lambda w: w.count(keys.MODES) > 0, 120, "modes flowing")
 
         for name in ("inference", "fpga_sim", "featurizer", "recorder"):
-            watch.until(lambda w, n=name: w.status[n].uptime_s > 3, 60, f"{name} settled")
-            watch.until(  # inference has seen this run's windows (after fpga_sim's restart)
-                lambda w: w.status["inference"].run_id == w.status["fpga_sim"].run_id,
+            watch.wait(lambda w, n=name: w.status(n).uptime_s > 3, 60, f"{name} settled")
+            watch.wait(  # inference has seen this run's windows (after fpga_sim's restart)
+                lambda w: w.status("inference").run_id == w.status("fpga_sim").run_id,
                 60,
                 "inference on the current run",
             )
-            before = dict(watch.count)
+            before = {f: watch.count(f) for f in (keys.WINDOWS, keys.MODES)}
             os.kill(pid_of(name, port), signal.SIGKILL)
-            watch.until(lambda w, n=name: w.restarts[n] == 1, 120, f"{name} back")
+            watch.wait(lambda w, n=name: restarts(w, n) == 1, 120, f"{name} back")
             # what flows downstream of it resumes
             flow = keys.WINDOWS if name in ("fpga_sim", "featurizer") else keys.MODES
-            watch.until(lambda w, f=flow, b=before: w.count[f] > b.get(f, 0) + 20, 120, flow)
+            watch.wait(lambda w, f=flow, b=before: w.count(f) > b[f] + 20, 120, flow)
             if name == "inference":  # the windows it missed while down: counted
                 restarted_at = time.monotonic()
-                watch.until(
+                watch.wait(
                     lambda w: w.counter("inference", "messages_before_join") > 0,
                     60,
                     "inference's outage counted",
                 )
             if name == "featurizer":  # the raw it missed: an outage counted at inference
-                watch.until(
+                watch.wait(
                     lambda w: (
                         w.counter("inference", "upstream_restarts") == 1
                         and w.counter("inference", "upstream_outage_samples") > 0
@@ -132,21 +99,21 @@ def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
             for service in ("featurizer", "inference"):
                 assert watch.counter(service, "rejected_implausible") == 0, service
             if name == "recorder":  # the new one finished the file the killed one tore
-                watch.until(
+                watch.wait(
                     lambda w: w.counter("recorder", "files_recovered") == 1,
                     60,
                     "the torn file finished",
                 )
-        watch.until(
-            lambda w: any(t > restarted_at for t in w.alerts),
+        watch.wait(
+            lambda w: any(t > restarted_at for t in w.times(keys.ALERTS)),
             180,
             "an alert after inference came back",
         )
         # (fpga_sim's restart also beat again on status/fpga_sim.orbits: not a service)
-        assert {s: watch.restarts[s] for s in services} == dict.fromkeys(services, 1)
+        assert {s: restarts(watch, s) for s in services} == dict.fromkeys(services, 1)
     finally:
         if watch:
-            watch.session.close()
+            watch.close()
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
         try:

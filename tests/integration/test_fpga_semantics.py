@@ -12,8 +12,8 @@ import pytest
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.transport import Session, TransportConfig, free_endpoint
-from tests.helpers import log_of, spawn
-from tests.integration.test_record import RECORDER, Tap
+from tests.helpers import Tap, log_of, spawn
+from tests.integration.test_record import RECORDER
 from tests.integration.test_stream import stop
 
 #: a tenth of the real rate, so the test's own peers do not load a CI machine
@@ -54,15 +54,18 @@ def test_a_stalled_subscriber_does_not_slow_the_sample_clock(shm_mib: int) -> No
     stalled = Session(cfg)
     inbox = stalled.inbox(keys.key("sim0", keys.RAW), maxsize=2)  # never read
     readers = [Reader(ep, shm_mib) for _ in range(2)]
-    tap = Tap(ep, name="status/fpga_sim")
+    tap = Tap(ep, "status/fpga_sim")
     try:
-        assert tap.wait_for(lambda t: t.status("fpga_sim").get("uptime_s", 0) > 0, 60), (
-            "no status from fpga_sim: " + log_of(fpga)
+        tap.wait(
+            lambda t: (st := t.status("fpga_sim")) is not None and st.uptime_s > 0,
+            60,
+            "a status from fpga_sim",
+            detail=lambda: log_of(fpga),
         )
         time.sleep(4.0)  # the clock runs while the subscriber stalls: what is measured
-        first = tap.status("fpga_sim")["counters"]
+        first = tap.status("fpga_sim").counters
         time.sleep(3.0)
-        c = tap.status("fpga_sim")["counters"]
+        c = tap.status("fpga_sim").counters
         published = c["samples_published"] - first["samples_published"]
         # blocked by the stalled link, the clock would have run on and the loop overrun:
         # it handed over >= 90 % of ~3 s of samples (a loaded machine may still drop a
@@ -91,16 +94,22 @@ def test_a_recorder_that_joins_a_run_under_way_records_its_start(tmp_path) -> No
 
     ep = free_endpoint()
     fpga = spawn([*FPGA, "-l", ep], stdout=None)
-    tap = Tap(ep, name="status/*")
+    tap = Tap(ep, "status/*")
     rec = None
     try:
-        assert tap.wait_for(lambda t: t.status("fpga_sim").get("state") == "running", 60)
-        run_id = tap.status("fpga_sim")["run_id"]
-        rec = spawn([*RECORDER, "-e", ep, "--out", str(tmp_path), "--raw", "off"])
-        waited = tap.wait_for(
-            lambda t: t.status("recorder").get("counters", {}).get("written", 0) > 0, 60
+        tap.wait(
+            lambda t: (st := t.status("fpga_sim")) is not None and st.state == "running",
+            60,
+            "fpga_sim running",
         )
-        assert waited, "the recorder wrote nothing: " + log_of(rec)
+        run_id = tap.status("fpga_sim").run_id
+        rec = spawn([*RECORDER, "-e", ep, "--out", str(tmp_path), "--raw", "off"])
+        tap.wait(
+            lambda t: t.counter("recorder", "written") > 0,
+            60,
+            "the recorder writing",
+            detail=lambda: log_of(rec),
+        )
         assert stop(rec) == 0
         (path,) = tmp_path.glob("*.mcap")
         starts = [m.decode(r.data).msg for r in mcap_io.read_messages(path, ["*/run/start"])]

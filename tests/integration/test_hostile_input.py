@@ -20,9 +20,9 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.transport import free_endpoint
 from services.bench import stream_commands
-from tests.helpers import log_of, poll
+from tests.helpers import Tap, log_of
 from tests.integration.test_inference_chain import inference_cmd
-from tests.integration.test_stream import Listener, start, stop
+from tests.integration.test_stream import start, stop
 from tests.unit.test_inference import build_tiny_model
 
 pytestmark = pytest.mark.slow
@@ -42,27 +42,26 @@ class Instrument:
             "featurizer": start([*cmds["featurizer"], "--thin", "10"]),
             "inference": start(inference_cmd(ep, "--model", str(model), "--forecast-every", "0")),
         }
-        self.listener = Listener(ep, raw=True)
+        # raw (50 MB/s) and windows: the newest of each is all a test forges from
+        fast = (keys.RAW, keys.WINDOWS)
+        self.listener = Tap(ep, "status/*", *fast, latest_only=fast)
         self.pub = {
             name: self.listener.session.publisher(keys.key("sim0", name))
             for name in (keys.RAW, keys.WINDOWS)
         }
-        up = self.listener.wait_for(lambda s: set(self.procs) <= set(s.statuses), 90)
-        assert up, f"services not up in 90 s: heard {sorted(self.listener.statuses)}"
+        self.listener.wait(lambda s: all(s.status(n) for n in self.procs), 90, "services up")
         assert self.control(command="start").ok
 
     def control(self, **request) -> m.ControlReply:
         return self.listener.control(**request)
 
     def counter(self, service: str, name: str) -> int:
-        with self.listener.lock:
-            return self.listener.statuses[service].counters.get(name, 0)
+        return self.listener.counter(service, name)
 
     def wait_counter(self, service: str, name: str, above: int, timeout: float = 30) -> None:
-        ok = poll(lambda: self.counter(service, name) > above, timeout, 0.05)
-        with self.listener.lock:
-            counters = self.listener.statuses[service].counters
-        assert ok, f"{service} {name} did not pass {above} in {timeout} s: {counters}"
+        self.listener.wait(
+            lambda s: s.counter(service, name) > above, timeout, f"{service} {name} past {above}"
+        )
 
     def still_serving(self) -> None:
         """Periods, windows and analysed windows all grow again."""
@@ -75,11 +74,11 @@ class Instrument:
         for name, p in self.procs.items():
             assert p.poll() is None, f"{name} exited {p.returncode}: {log_of(p)[-2000:]}"
 
-    def last(self, name: str):
-        """The newest of what the listener keeps under ``name`` (raw, windows)."""
-        assert self.listener.wait_for(lambda s: len(getattr(s, name)) > 0, 30), f"no {name} in 30 s"
-        with self.listener.lock:
-            return getattr(self.listener, name)[-1]
+    def last(self, name: str) -> tuple[m.Message, dict[str, np.ndarray]]:
+        """The newest message the listener heard on ``name`` (raw, windows), and its arrays."""
+        self.listener.wait(lambda s: s.count(name) > 0, 30, f"a {name} message")
+        d = self.listener.messages(name)[-1]
+        return d.msg, d.arrays
 
     def close(self) -> None:
         self.listener.close()
@@ -103,7 +102,7 @@ def test_one_raw_chunk_far_ahead_is_refused_and_periods_flow(instrument) -> None
     """Row 2: a raw chunk of the live run with seq 2**62 used to freeze the featurizer
     (every real chunk 'out of order' after it, 0 periods/s)."""
     inst = instrument
-    real = inst.last("raw")
+    real, _ = inst.last("raw")
     forged = real.model_copy(update={"seq": 2**62, "first_sample": 2**62})
     before = inst.counter("featurizer", "rejected_implausible")
     inst.pub[keys.RAW].put(m.encode(forged, {"samples": np.zeros(real.n_samples, np.int16)}))
@@ -207,7 +206,7 @@ def test_one_raw_chunk_of_another_run_ends_nothing(instrument) -> None:
     """A raw chunk with another run id used to restart the featurizer's run twice and,
     through its windows, reset inference's (clearing every active mode)."""
     inst = instrument
-    real = inst.last("raw")
+    real, _ = inst.last("raw")
     forged = real.model_copy(update={"run_id": "forged-run", "seq": real.seq + 1})
     before = inst.counter("featurizer", "rejected_other_run")
     resets = inst.counter("inference", "resets_run_change")

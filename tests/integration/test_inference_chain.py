@@ -15,8 +15,8 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.model.predictor import DEFAULT_MODEL
 from services.bench import stream_commands
-from tests.helpers import log_of
-from tests.integration.test_stream import Listener, free_endpoint, start, stop
+from tests.helpers import Tap, log_of
+from tests.integration.test_stream import free_endpoint, start, stop
 from tests.unit.test_inference import build_tiny_model
 
 # dataset1, y = 0.0063, forward from below the tapping branch (0.990) past its end: mode 2
@@ -58,39 +58,31 @@ class Chain:
             "inference": start(inference_cmd(ep, *inference_args)),
             "alerts": start(alerts_cmd(ep)),
         }
-        self.listener = Listener(ep)
-        self.truth: list[m.Truth] = []
-        self.modes: list[m.Modes] = []
-        self.run_stop: m.RunStop | None = None
-        for name in (keys.TRUTH, keys.MODES, keys.RUN_STOP):
-            self.listener.session.subscribe(keys.key("sim0", name), self._on)
+        self.listener = Tap(ep, keys.TRUTH, keys.MODES, keys.RUN_STOP, "status/*")
 
-    def _on(self, key: str, payload: bytes) -> None:
-        msg = m.decode(payload).msg
-        with self.listener.lock:
-            if isinstance(msg, m.RunStop):
-                self.run_stop = msg
-            else:
-                (self.truth if isinstance(msg, m.Truth) else self.modes).append(msg)
+    def messages(self, name: str) -> list[m.Message]:
+        """What the listener heard on ``name`` (truth, modes), decoded."""
+        return [d.msg for d in self.listener.messages(name)]
 
-    def drained(self, timeout: float = 30) -> bool:
+    def drained(self, timeout: float = 30) -> None:
         """Wait until the featurizer has taken every chunk of the run and inference every
         window the featurizer published (analysed or dropped): statuses come once a
         second, so a featurizer count alone may be one from before its last chunks."""
 
-        def done(s) -> bool:
-            z, i = s.statuses["featurizer"].counters, s.statuses["inference"].counters
+        def done(s: Tap) -> bool:
+            z, i = s.status("featurizer").counters, s.status("inference").counters
+            run_stop = self.messages(keys.RUN_STOP)
             return (
-                self.run_stop is not None
-                and z.get("chunks_ok", 0) == self.run_stop.chunks
+                bool(run_stop)
+                and z.get("chunks_ok", 0) == run_stop[-1].chunks
                 and i.get("windows_analysed", 0) + i.get("dropped", 0) == z["windows_out"] > 0
             )
 
-        return self.listener.wait_for(done, timeout)
+        self.listener.wait(done, timeout, "every chunk and window taken")
 
-    def ready(self, timeout: float = 90) -> bool:
+    def ready(self, timeout: float = 90) -> None:
         services = {"fpga_sim", "featurizer", "inference"}
-        return self.listener.wait_for(lambda s: services <= set(s.statuses), timeout)
+        self.listener.wait(lambda s: all(s.status(n) for n in services), timeout, "services up")
 
     def close(self) -> None:
         self.listener.close()
@@ -142,10 +134,10 @@ CHAIN_ARGS = [
 @pytest.mark.parametrize("chain", [(CHAIN_ARGS,)], indirect=True)
 def test_mode2_alerts_match_the_truth_across_the_onset(chain) -> None:
     """The shipped model's mode-2 onset and clear lie within two sweep steps of the truth."""
-    assert chain.ready(), "services did not come up"
+    chain.ready()
     assert chain.listener.control(command="start").ok
-    assert chain.listener.stopped.wait(60)
-    assert chain.drained()
+    chain.listener.wait(lambda s: s.count(keys.RUN_STOP), 60, "the run's stop")
+    chain.drained()
     assert stop(chain.procs["inference"]) == 0  # SIGTERM: exits 0 (clearing nothing active)
     chain.procs["alerts"].terminate()
     out, _ = chain.procs["alerts"].communicate(timeout=20)
@@ -153,15 +145,15 @@ def test_mode2_alerts_match_the_truth_across_the_onset(chain) -> None:
     alerts = [m.Alert.model_validate_json(line) for line in out.splitlines() if line]
     mode2 = [a for a in alerts if a.mode == 2]
     assert [a.transition for a in mode2] == ["onset", "clear"], out
-    on_hz, off_hz = _transitions(chain.truth)
+    on_hz, off_hz = _transitions(chain.messages(keys.TRUTH))
     assert abs(mode2[0].drive_frequency_hz - on_hz) <= 2 * STEP_HZ + 1, (mode2[0], on_hz)
     assert abs(mode2[1].drive_frequency_hz - off_hz) <= 2 * STEP_HZ + 1, (mode2[1], off_hz)
     assert all(a.cause == "debounced" and a.source == "harmonic" for a in mode2)
-    status = chain.listener.statuses["inference"]
+    status = chain.listener.status("inference")
     assert status.counters.get("rejected", 0) == 0 and status.counters.get("dropped", 0) == 0
     assert status.gauges["latency_p99_ms"] > 0
     # the flag stream: every analysed window once, in order
-    index = np.concatenate([mo.period_index for mo in chain.modes])
+    index = np.concatenate([mo.period_index for mo in chain.messages(keys.MODES)])
     assert np.all(np.diff(index) > 0) and index.size == status.counters["windows_analysed"]
     for name in ("featurizer", "fpga_sim"):
         assert stop(chain.procs[name]) == 0
@@ -177,22 +169,20 @@ def test_a_stream_of_other_windows_is_refused_counted_and_the_service_stays(smal
     )
     procs = [start(cmds["fpga_sim"]), start([*cmds["featurizer"], "--points", "200"])]
     inf = start(inference_cmd(ep, "--model", str(small_model)))
-    listener = Listener(ep)
+    listener = Tap(ep, "status/*")
     try:
-        assert listener.wait_for(
-            lambda s: {"fpga_sim", "featurizer", "inference"} <= set(s.statuses), 90
+        listener.wait(
+            lambda s: all(s.status(n) for n in ("fpga_sim", "featurizer", "inference")),
+            90,
+            "services up",
         )
         assert listener.control(command="start").ok
 
-        def refusing(s) -> bool:
-            st = s.statuses["inference"]
-            return st.counters.get("rejected_model_mismatch", 0) >= 20
+        def refusing(s: Tap) -> bool:
+            return s.counter("inference", "rejected_model_mismatch") >= 20
 
-        assert listener.wait_for(refusing, 60), (
-            "inference counted no 20 refused windows messages in 60 s",
-            listener.statuses["inference"],
-        )
-        st = listener.statuses["inference"]
+        listener.wait(refusing, 60, "inference's 20 refused windows messages")
+        st = listener.status("inference")
         assert inf.poll() is None, "inference exited on a windows message"
         assert st.state.startswith("waiting: every windows message refused"), st.state
         assert st.counters.get("windows_analysed", 0) == 0
@@ -215,19 +205,19 @@ def test_overload_drops_the_oldest_windows_and_keeps_latency_bounded(small_model
     args = ["--model", str(small_model), "--queue", "64", "--batch", "16", "--slow-ms", "30"]
     c = Chain(args, sweep=sweep)
     try:
-        assert c.ready()
+        c.ready()
         assert c.listener.control(command="start").ok
-        assert c.listener.stopped.wait(60)
+        c.listener.wait(lambda s: s.count(keys.RUN_STOP), 60, "the run's stop")
 
-        assert c.drained()
-        st = c.listener.statuses["inference"]
+        c.drained()
+        st = c.listener.status("inference")
         counters = st.counters
         assert counters["dropped"] > 0
         assert counters["windows_analysed"] + counters["dropped"] == counters["windows_in"]
         # a window waits for the batch in progress when it arrives, then for at most
         # queue / batch batches, its own included (one more for the noise of a loaded
         # machine's batch times); without the drops the last would wait for the backlog
-        per_batch_ms = counters["model_us"] / 1e3 / counters["batches"]
+        per_batch_ms = counters["poll_us"] / 1e3 / counters["batches"]  # model and messages
         assert per_batch_ms >= 30
         bound = (1 + 64 / 16 + 1) * per_batch_ms + 300  # (a first call at a new batch
         # shape re-optimises the TorchScript graph: one batch can take several times more)
@@ -248,8 +238,8 @@ def test_afm_alerts_prints_the_instrument_state() -> None:
     cmds = stream_commands(ep, SWEEP, 131072)
     fpga = start(cmds["fpga_sim"])
     try:
-        listener = Listener(ep)
-        assert listener.wait_for(lambda s: "fpga_sim" in s.statuses, 60)
+        listener = Tap(ep, "status/*")
+        listener.wait(lambda s: s.status("fpga_sim"), 60, "fpga_sim's status")
         listener.close()
         proc = start([*alerts_cmd(ep), "--state"])
         line = proc.stdout.readline()

@@ -7,7 +7,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections import defaultdict
 
@@ -15,59 +14,14 @@ import pytest
 
 from afm_core import keys
 from afm_core import messages as m
-from afm_core.transport import Session, TransportConfig
+from afm_core.transport import TransportConfig
 from replay import mcap_io
 from services.bench import stream_commands
 from tests.foxglove_check import foxglove_readable
-from tests.helpers import log_of, poll
+from tests.helpers import Tap, log_of
 from tests.integration.test_stream import SWEEP, free_endpoint, start, stop
 
 RECORDER = [sys.executable, "-m", "services.recorder", "--log-level", "WARNING"]
-
-
-class Tap:
-    """A test-side peer that keeps every payload of afm/<instrument>/**, bytes as
-    received, per key in arrival order."""
-
-    def __init__(
-        self, endpoint: str, instrument: str = "sim0", listen: bool = False, name: str = "**"
-    ) -> None:
-        cfg = (
-            TransportConfig(listen=[endpoint])
-            if listen
-            else TransportConfig(connect=[endpoint], listen=["tcp/127.0.0.1:0"])
-        )
-        self.session = Session(cfg)
-        self.lock = threading.Lock()
-        self.by_key: dict[str, list[bytes]] = defaultdict(list)
-        self.arrivals: list[tuple[str, bytes, int]] = []
-        self.session.subscribe(keys.key(instrument, name), self._on)
-
-    def _on(self, key: str, payload: bytes) -> None:
-        with self.lock:
-            self.by_key[key].append(payload)
-            self.arrivals.append((key, payload, time.monotonic_ns()))
-
-    def status(self, service: str, instrument: str = "sim0") -> dict:
-        with self.lock:
-            got = self.by_key.get(keys.status(instrument, service))
-            return json.loads(got[-1]) if got else {}
-
-    def wait_for(self, predicate, timeout: float) -> bool:
-        return poll(lambda: predicate(self), timeout, 0.02)
-
-    def control(self, command: str) -> None:
-        reply = self.session.query(
-            keys.key("sim0", keys.CONTROL), json.dumps({"command": command}).encode()
-        )
-        assert json.loads(reply[0])["ok"]
-
-    def close(self) -> None:
-        self.session.close()
-
-
-def _counter(service: str, name: str):
-    return lambda tap: tap.status(service).get("counters", {}).get(name, 0)
 
 
 @pytest.fixture
@@ -83,8 +37,7 @@ def live(tmp_path, request):
     }
     tap = Tap(ep)
     try:
-        up = tap.wait_for(lambda t: all(t.status(s) for s in procs), 60)
-        assert up, "services did not come up"
+        tap.wait(lambda t: all(t.status(s) for s in procs), 60, "services up")
         yield tap, procs, tmp_path
     finally:
         tap.close()
@@ -94,14 +47,13 @@ def live(tmp_path, request):
 
 
 def _run_to_the_end(tap: Tap) -> None:
-    tap.control("start")
-    raw, stop_key = keys.key("sim0", keys.RAW), keys.key("sim0", keys.RUN_STOP)
-    assert tap.wait_for(lambda t: t.by_key.get(stop_key), 60)
-    n_raw = len(tap.by_key[raw])
+    assert tap.control(command="start").ok
+    tap.wait(lambda t: t.count(keys.RUN_STOP), 60, "the run's stop")
+    n_raw = tap.count(keys.RAW)
     # the featurizer's last periods are out, and the recorder has taken all of it in
-    assert tap.wait_for(lambda t: _counter("featurizer", "chunks_ok")(t) == n_raw, 30)
-    n_data = sum(len(v) for k, v in tap.by_key.items() if "/status/" not in k)
-    assert tap.wait_for(lambda t: _counter("recorder", "received")(t) >= n_data, 30)
+    tap.wait(lambda t: t.counter("featurizer", "chunks_ok") == n_raw, 30, f"{n_raw} chunks_ok")
+    n_data = sum(tap.count(n) for n in tap.names() if not n.startswith("status/"))
+    tap.wait(lambda t: t.counter("recorder", "received") >= n_data, 30, f"{n_data} received")
 
 
 def _not_status(topic: str) -> bool:
@@ -128,16 +80,17 @@ def test_a_live_run_is_recorded_byte_for_byte(live) -> None:
     for r in mcap_io.read_messages(path):
         recorded[r.topic].append(r)
     # every message of the run, on its key, in order, bytes identical to what the tap got
-    data_keys = {k for k in tap.by_key if _not_status(k)}
+    data_keys = {keys.key("sim0", n) for n in tap.names() if not n.startswith("status/")}
     assert {k for k in recorded if _not_status(k)} == data_keys
     assert {keys.name_of(k)[1] for k in data_keys} >= {"raw", "periods", "windows", "truth"}
     for k in data_keys:
-        assert [r.data for r in recorded[k]] == tap.by_key[k], k
-        assert [r.sequence for r in recorded[k]] == list(range(len(tap.by_key[k])))
+        tapped = tap.payloads(keys.name_of(k)[1])
+        assert [r.data for r in recorded[k]] == tapped, k
+        assert [r.sequence for r in recorded[k]] == list(range(len(tapped)))
     # status messages: the ones both saw are the same bytes
     for k, recs in recorded.items():
         if not _not_status(k):
-            assert _same_statuses([r.data for r in recs], tap.by_key[k]), k
+            assert _same_statuses([r.data for r in recs], tap.payloads(keys.name_of(k)[1])), k
     # the recorder's own counts agree with the file
     s = mcap_io.summarize(path)
     assert s["complete"] and s["messages"] == final["written"] == final["received"]
@@ -189,10 +142,10 @@ def test_replay_into_a_second_recorder_gives_the_same_messages_in_order(live) ->
     ep2 = free_endpoint()
     # the test listens to the second recorder's status only: the recorder is then the one
     # subscriber whose matching the replay waits for before its first message
-    tap2 = Tap(ep2, instrument="sim0-replay", listen=True, name="status/recorder")
+    tap2 = Tap(TransportConfig(listen=[ep2]), "status/recorder", instrument="sim0-replay")
     rec2 = start([*RECORDER, "-e", ep2, "-i", "sim0-replay", "--out", str(tmp / "rec2")])
     try:
-        assert tap2.wait_for(lambda t: t.status("recorder", "sim0-replay"), 30)
+        tap2.wait(lambda t: t.status("recorder"), 30, "the second recorder up")
         rate = 1.0
         play = subprocess.run(
             [sys.executable, "-m", "services.cli", "replay", path, "-e", ep2, "--rate", "1"],
@@ -207,10 +160,12 @@ def test_replay_into_a_second_recorder_gives_the_same_messages_in_order(live) ->
         def taken_in(t: Tap) -> int:
             """Messages the recorder received, less its own beats (the one with seq k
             comes after k of them)."""
-            st = t.status("recorder", "sim0-replay")
-            return st["counters"]["received"] - st["seq"] if st else 0
+            st = t.status("recorder")
+            return st.counters["received"] - st.seq if st else 0
 
-        assert tap2.wait_for(lambda t: taken_in(t) >= n, 30), (taken_in(tap2), n)
+        tap2.wait(
+            lambda t: taken_in(t) >= n, 30, f"{n} taken in", detail=lambda: (taken_in(tap2), n)
+        )
         assert stop(rec2) == 0
         out2, _ = rec2.communicate()
     finally:
@@ -245,14 +200,14 @@ def test_replay_into_a_second_recorder_gives_the_same_messages_in_order(live) ->
 def test_sigkill_mid_run_then_recover_keeps_everything_up_to_the_last_chunk(live) -> None:
     tap, procs, tmp = live
     raw = keys.key("sim0", keys.RAW)
-    tap.control("start")
+    assert tap.control(command="start").ok
 
     # kill mid-run, once the file holds several raw chunks (1 MiB MCAP chunks)
     def file_size(_) -> int:
         files = list((tmp / "rec").glob("*.mcap"))
         return files[0].stat().st_size if files else 0
 
-    assert tap.wait_for(lambda t: file_size(t) > 8e6, 30)
+    tap.wait(lambda t: file_size(t) > 8e6, 30, "8 MB in the recording")
     # what the file held before the kill: its complete records (a chunk being written at
     # that instant is not yet one; the file's size alone counted its torn half)
     (live_file,) = (tmp / "rec").glob("*.mcap")
@@ -260,7 +215,7 @@ def test_sigkill_mid_run_then_recover_keeps_everything_up_to_the_last_chunk(live
     seen = mcap_io.recover(tmp / "snapshot.mcap", tmp / "snapshot-fixed.mcap").salvaged_bytes
     procs["recorder"].send_signal(signal.SIGKILL)
     procs["recorder"].wait(timeout=10)
-    assert not tap.by_key.get(keys.key("sim0", keys.RUN_STOP)), "killed after the run"
+    assert not tap.count(keys.RUN_STOP), "killed after the run"
     (crashed,) = (tmp / "rec").glob("*.mcap")
     with pytest.raises(mcap_io.McapError):
         list(mcap_io.read_messages(crashed))
@@ -282,13 +237,14 @@ def test_sigkill_mid_run_then_recover_keeps_everything_up_to_the_last_chunk(live
     assert got[raw]
     # per data key: exactly the first messages the tap received, byte for byte
     for k, payloads in got.items():
+        tapped = tap.payloads(keys.name_of(k)[1])
         if _not_status(k):
-            assert payloads == tap.by_key[k][: len(payloads)], k
+            assert payloads == tapped[: len(payloads)], k
         else:
-            assert _same_statuses(payloads, tap.by_key[k]), k
+            assert _same_statuses(payloads, tapped), k
     s = mcap_io.summarize(fixed)
     assert s["complete"] and s["metadata"]["modewatch"]["instrument"] == "sim0"
-    assert tap.wait_for(lambda t: t.by_key.get(keys.key("sim0", keys.RUN_STOP)), 60)
+    tap.wait(lambda t: t.count(keys.RUN_STOP), 60, "the run's stop")
     for name in ("fpga_sim", "featurizer"):
         assert stop(procs[name]) == 0
 
@@ -362,21 +318,20 @@ def test_a_recorder_restarted_mid_run_counts_the_outage_not_the_run(tmp_path) ->
     tap = Tap(ep)
     second = None
     try:
-        assert tap.wait_for(lambda t: t.status("fpga_sim") and t.status("recorder"), 60)
-        tap.control("start")
-        assert tap.wait_for(lambda t: _counter("recorder", "written")(t) > 40, 30)
+        tap.wait(lambda t: t.status("fpga_sim") and t.status("recorder"), 60, "services up")
+        assert tap.control(command="start").ok
+        tap.wait(lambda t: t.counter("recorder", "written") > 40, 30, "40 written")
         first.send_signal(signal.SIGKILL)
         first.wait(timeout=10)
         (torn,) = out.glob("*.mcap")
         assert not mcap_io.is_finished(torn)
         second = start(recorder)
-        assert tap.wait_for(lambda t: _counter("recorder", "files_recovered")(t) == 1, 60)
-        assert tap.wait_for(lambda t: _counter("recorder", "written")(t) > 20, 30)
-        tap.control("stop")
-        stop_key = keys.key("sim0", keys.RUN_STOP)
-        assert tap.wait_for(lambda t: t.by_key.get(stop_key), 60)
+        tap.wait(lambda t: t.counter("recorder", "files_recovered") == 1, 60, "the torn file")
+        tap.wait(lambda t: t.counter("recorder", "written") > 20, 30, "20 written")
+        assert tap.control(command="stop").ok
+        tap.wait(lambda t: t.count(keys.RUN_STOP), 60, "the run's stop")
         ended = time.time_ns()
-        assert tap.wait_for(lambda t: t.status("recorder")["t_ns"] > ended, 30)  # taken in
+        tap.wait(lambda t: t.status("recorder").t_ns > ended, 30, "a later status")  # taken in
         assert stop(second) == 0, log_of(second)[-3000:]
         final = json.loads(second.communicate()[0].strip().splitlines()[-1])
         assert stop(sim) == 0
@@ -437,18 +392,15 @@ def test_a_recorder_that_cannot_write_backs_off_and_every_file_it_lists_is_whole
     tap = Tap(ep)
     states: set[str] = set()
     try:
-        assert tap.wait_for(lambda t: t.status("fpga_sim") and t.status("recorder"), 60)
-        tap.control("start")
+        tap.wait(lambda t: t.status("fpga_sim") and t.status("recorder"), 60, "services up")
+        assert tap.control(command="start").ok
         t0 = time.monotonic()
 
         def failing(t) -> bool:
-            states.add(t.status("recorder").get("state", ""))
-            return _counter("recorder", "write_errors")(t) >= 3
+            states.add(t.status("recorder").state)
+            return t.counter("recorder", "write_errors") >= 3
 
-        assert tap.wait_for(failing, 60), (
-            "fewer than 3 write errors in 60 s",
-            tap.status("recorder"),
-        )
+        tap.wait(failing, 60, "3 write errors")
         elapsed = time.monotonic() - t0
         assert rec.poll() is None, "the recorder exited on a write error"
         rec.send_signal(signal.SIGTERM)

@@ -16,15 +16,13 @@ import subprocess
 import sys
 import threading
 import time
-from collections import Counter
 
 import pytest
 
 from afm_core import keys
-from afm_core import messages as m
-from afm_core.transport import Session, TransportConfig, free_endpoint
+from afm_core.transport import TransportConfig, free_endpoint
 from tests import helpers
-from tests.helpers import poll
+from tests.helpers import Tap
 
 PY = sys.executable
 #: a slow, paced stream (25 MS/s, 380 chunks/s) that two shared cores keep up with; raw
@@ -83,41 +81,6 @@ def client_cmds(endpoint: str) -> dict[str, list[str]]:
     }
 
 
-class Watcher:
-    """A client-mode test session: counts windows, keeps the latest Status of each service."""
-
-    def __init__(self, endpoint: str) -> None:
-        self.session = Session(TransportConfig(mode="client", connect=[endpoint]))
-        self.lock = threading.Lock()
-        self.count: Counter[str] = Counter()
-        self.statuses: dict[str, m.Status] = {}
-        self.session.subscribe(keys.key("sim0", keys.WINDOWS), self._on)
-        self.session.subscribe(keys.key("sim0", "status/*"), self._on)
-
-    def _on(self, key: str, payload: bytes) -> None:
-        _, name = keys.name_of(key)
-        with self.lock:
-            self.count[name] += 1
-            if name.startswith("status/"):
-                st = m.decode(payload, expect=m.Status).msg
-                self.statuses[st.service] = st
-
-    def wait_for(self, predicate, timeout: float) -> bool:
-        return poll(lambda: predicate(self), timeout, lock=self.lock)
-
-    def windows(self) -> int:
-        with self.lock:
-            return self.count[keys.WINDOWS]
-
-    def counter(self, service: str, name: str) -> int:
-        with self.lock:
-            st = self.statuses.get(service)
-            return st.counters.get(name, 0) if st else 0
-
-    def close(self) -> None:
-        self.session.close()
-
-
 def stop_all(procs: dict[str, subprocess.Popen]) -> dict[str, int]:
     codes = {}
     for p in procs.values():
@@ -139,12 +102,17 @@ def errors(procs: dict[str, subprocess.Popen]) -> str:
     return "\n".join(out)
 
 
-def flowing(w: Watcher, timeout: float) -> bool:
+def watch(endpoint: str) -> Tap:
+    """A client-mode test session: counts windows, keeps the Status of each service."""
+    cfg = TransportConfig(mode="client", connect=[endpoint])
+    return Tap(cfg, keys.WINDOWS, "status/*", latest_only=[keys.WINDOWS])
+
+
+def flowing(w: Tap, timeout: float, where: str) -> None:
     """Windows arrive and keep arriving (two reads 1 s apart, both growing)."""
-    if not w.wait_for(lambda s: s.count[keys.WINDOWS] > 0, timeout):
-        return False
-    n = w.windows()
-    return w.wait_for(lambda s: s.count[keys.WINDOWS] > n + 10, 30)
+    w.wait(lambda s: s.count(keys.WINDOWS) > 0, timeout, f"windows {where}")
+    n = w.count(keys.WINDOWS)
+    w.wait(lambda s: s.count(keys.WINDOWS) > n + 10, 30, f"windows still coming {where}")
 
 
 @pytest.mark.slow
@@ -157,14 +125,19 @@ def test_clients_through_router_survive_a_router_restart() -> None:
         wait_port("127.0.0.1", port)
         for name, cmd in client_cmds(ep).items():
             procs[name] = spawn(cmd)
-        watcher = Watcher(ep)
+        watcher = watch(ep)
         up = {"fpga_sim", "featurizer", "router"}
-        assert watcher.wait_for(lambda s: up <= set(s.statuses), UP_S), errors(procs)
-        # the router sees its three clients (the two services and this test)
-        assert watcher.wait_for(lambda s: s.statuses["router"].gauges.get("clients", 0) >= 3, 10), (
-            watcher.statuses["router"]
+        watcher.wait(
+            lambda s: all(s.status(n) for n in up), UP_S, "services up", lambda: errors(procs)
         )
-        assert flowing(watcher, 60), "no windows through the router"
+        # the router sees its three clients (the two services and this test)
+        watcher.wait(
+            lambda s: s.status("router").gauges.get("clients", 0) >= 3,
+            10,
+            "the router's three clients",
+            lambda: watcher.status("router"),
+        )
+        flowing(watcher, 60, "through the router")
         # raw never blocks the source: a chunk a link could not take in time is already a
         # counted gap; the fault's own are counted from here
         g0, l0 = (
@@ -176,16 +149,19 @@ def test_clients_through_router_survive_a_router_restart() -> None:
         procs["router"].kill()
         procs["router"].wait()
         time.sleep(5.0)
-        during = watcher.windows()
+        during = watcher.count(keys.WINDOWS)
         procs["router"] = spawn(router_cmd(ep))  # the same port
         wait_port("127.0.0.1", port)
         # every client reconnects by itself; the featurizer counts the hole in the stream
-        assert watcher.wait_for(lambda s: s.count["status/router"] > 0, 30)
-        assert watcher.wait_for(
-            lambda s: s.statuses["featurizer"].counters.get("gaps", 0) >= g0 + 1, 60
-        ), errors(procs)
+        watcher.wait(lambda s: s.count("status/router") > 0, 30, "the router's status")
+        watcher.wait(
+            lambda s: s.counter("featurizer", "gaps") >= g0 + 1,
+            60,
+            "the featurizer's gap",
+            lambda: errors(procs),
+        )
         assert watcher.counter("featurizer", "samples_lost") > l0
-        assert watcher.wait_for(lambda s: s.count[keys.WINDOWS] > during + 50, 60)
+        watcher.wait(lambda s: s.count(keys.WINDOWS) > during + 50, 60, "50 more windows")
         for name in ("fpga_sim", "featurizer"):
             assert procs[name].poll() is None, (name, errors(procs))
     finally:
@@ -289,11 +265,14 @@ def test_featurizer_link_down_5_s_reconnects_and_counts_the_lost_windows() -> No
         feat = cmds["featurizer"]
         feat[feat.index(ep)] = f"tcp/127.0.0.1:{relay.port}"  # its link runs through the relay
         procs["featurizer"] = spawn(feat)
-        watcher = Watcher(ep)
-        assert watcher.wait_for(lambda s: {"fpga_sim", "featurizer"} <= set(s.statuses), UP_S), (
-            errors(procs)
+        watcher = watch(ep)
+        watcher.wait(
+            lambda s: s.status("fpga_sim") and s.status("featurizer"),
+            UP_S,
+            "services up",
+            lambda: errors(procs),
         )
-        assert flowing(watcher, 60), "no windows through the relay"
+        flowing(watcher, 60, "through the relay")
         # a chunk the link could not take in time is already a counted gap (raw never
         # blocks the source): the fault's own are counted from here
         before = {
@@ -304,18 +283,21 @@ def test_featurizer_link_down_5_s_reconnects_and_counts_the_lost_windows() -> No
         # the link down for 5 s: the featurizer's connection reset, reconnects refused
         relay.down()
         time.sleep(5.0)
-        during = watcher.windows()
+        during = watcher.count(keys.WINDOWS)
         relay.up()
-        assert watcher.wait_for(
-            lambda s: s.statuses["featurizer"].counters.get("gaps", 0) >= before["gaps"] + 1, 60
-        ), errors(procs)
+        watcher.wait(
+            lambda s: s.counter("featurizer", "gaps") >= before["gaps"] + 1,
+            60,
+            "the featurizer's gap",
+            lambda: errors(procs),
+        )
         assert relay.accepted >= 2, "the featurizer did not reconnect"
         for name in ("samples_lost", "periods_lost", "windows_lost"):
             assert watcher.counter("featurizer", name) > before[name], (
                 name,
-                watcher.statuses["featurizer"],
+                watcher.status("featurizer"),
             )
-        assert watcher.wait_for(lambda s: s.count[keys.WINDOWS] > during + 50, 60)
+        watcher.wait(lambda s: s.count(keys.WINDOWS) > during + 50, 60, "50 more windows")
 
         # a stalled link for 5 s (nothing moves, nothing is reset): it resumes by itself,
         # and whatever it cost is counted
@@ -326,8 +308,10 @@ def test_featurizer_link_down_5_s_reconnects_and_counts_the_lost_windows() -> No
         relay.stall()
         time.sleep(5.0)
         relay.up()
-        n = watcher.windows()
-        assert watcher.wait_for(lambda s: s.count[keys.WINDOWS] > n + 50, 60), errors(procs)
+        n = watcher.count(keys.WINDOWS)
+        watcher.wait(
+            lambda s: s.count(keys.WINDOWS) > n + 50, 60, "50 more windows", lambda: errors(procs)
+        )
         if watcher.counter("featurizer", "gaps") > gaps:
             assert watcher.counter("featurizer", "samples_lost") > lost
         for name in ("fpga_sim", "featurizer"):
@@ -398,11 +382,13 @@ def test_emulator_and_featurizer_in_two_namespaces_through_a_router(namespaces) 
         feat = client_cmds(f"tcp/10.77.2.1:{port}")["featurizer"]
         procs["fpga_sim"] = spawn(fpga, ["ip", "netns", "exec", ns_a])
         procs["featurizer"] = spawn(feat, ["ip", "netns", "exec", ns_b])
-        watcher = Watcher(lo)
+        watcher = watch(lo)
         up = {"fpga_sim", "featurizer"}
-        assert watcher.wait_for(lambda s: up <= set(s.statuses), UP_S), errors(procs)
-        assert flowing(watcher, 60), "no windows across the namespaces"
-        assert watcher.wait_for(lambda s: s.statuses["featurizer"].counters.get("chunks_ok"), 10)
+        watcher.wait(
+            lambda s: all(s.status(n) for n in up), UP_S, "services up", lambda: errors(procs)
+        )
+        flowing(watcher, 60, "across the namespaces")
+        watcher.wait(lambda s: s.counter("featurizer", "chunks_ok"), 10, "chunks_ok")
     finally:
         if watcher:
             watcher.close()

@@ -16,9 +16,7 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
-from collections import defaultdict
 from pathlib import Path
 
 import pytest
@@ -27,34 +25,9 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.security import init_secure_dir
 from afm_core.transport import OpenError, Session, TransportConfig, TransportError, free_endpoint
-from tests.helpers import log_of, poll, spawn
+from tests.helpers import Tap, log_of, poll, spawn
 
 INSTRUMENT = "sim0"
-
-
-class Inbox:
-    """Every sample a session receives, by key, from any number of subscriptions."""
-
-    def __init__(self, session: Session, *key_exprs: str) -> None:
-        self.lock = threading.Lock()
-        self.got: dict[str, list[bytes]] = defaultdict(list)
-        for k in key_exprs:
-            session.subscribe(k, self._on)
-
-    def _on(self, key: str, payload: bytes) -> None:
-        with self.lock:
-            self.got[keys.name_of(key)[1]].append(bytes(payload))
-
-    def names(self) -> set[str]:
-        with self.lock:
-            return {k for k, v in self.got.items() if v}
-
-    def payloads(self, name: str) -> list[bytes]:
-        with self.lock:
-            return list(self.got[name])
-
-    def wait(self, predicate, timeout: float = 20.0) -> bool:
-        return poll(lambda: predicate(self), timeout)
 
 
 @pytest.fixture
@@ -96,11 +69,10 @@ def test_controller_reads_alerts_and_status_and_can_do_nothing_else(secured) -> 
     inst_a = client(sd.client_config("instrument"))  # the publishing services
     inst_b = client(sd.client_config("instrument"))  # a consuming service
     ctl = client(sd.client_config("controller"))
-    every = keys.everything(INSTRUMENT)
     names = ("alerts", "status/featurizer", "raw", "periods", "windows", "modes", "control")
-    to_ctl = Inbox(ctl, *(keys.key(INSTRUMENT, n) for n in names))
-    to_b = Inbox(inst_b, every)
-    to_a = Inbox(inst_a, every)
+    to_ctl = Tap(ctl, *names, instrument=INSTRUMENT)
+    to_b = Tap(inst_b, instrument=INSTRUMENT)
+    to_a = Tap(inst_a, instrument=INSTRUMENT)
     inst_a.queryable(keys.key(INSTRUMENT, keys.CONTROL), lambda _: b'{"state": "running"}')
     inst_a.queryable(keys.key(INSTRUMENT, keys.STATE), lambda _: b'{"state": "read only"}')
 
@@ -109,13 +81,13 @@ def test_controller_reads_alerts_and_status_and_can_do_nothing_else(secured) -> 
 
     # allowed: the instrument's samples reach the other instrument session and, for alerts
     # and status only, the controller (published until the links and routes are up)
-    def published_and_read(inbox: Inbox) -> bool:
+    def published_and_read(inbox: Tap) -> bool:
         for p in pubs.values():
             p.put(b"a")
         return {"alerts", "status/featurizer"} <= inbox.names()
 
-    assert to_ctl.wait(published_and_read), to_ctl.names()
-    assert to_b.wait(lambda s: set(names[:-1]) <= s.names()), to_b.names()
+    to_ctl.wait(published_and_read, 20, "alerts and status at the controller")
+    to_b.wait(lambda s: set(names[:-1]) <= s.names(), 20, "every name at the instrument")
     # allowed: an instrument session's state query is answered
     assert inst_b.query(keys.key(INSTRUMENT, keys.CONTROL), b"{}", timeout=5) == [
         b'{"state": "running"}'
@@ -131,10 +103,11 @@ def test_controller_reads_alerts_and_status_and_can_do_nothing_else(secured) -> 
     assert ctl.query(keys.key(INSTRUMENT, keys.CONTROL), b'{"command": "stop"}', timeout=3) == []
     for p in pubs.values():  # a last round from the instrument: the links are still up
         p.put(b"z")
-    assert to_b.wait(lambda s: b"z" in s.payloads("raw"))
+    to_b.wait(lambda s: b"z" in s.payloads("raw"), 20, "the last round")
     time.sleep(0.5)
     for inbox in (to_b, to_a):
-        assert all(b"forged by the controller" not in inbox.payloads(n) for n in names), inbox.got
+        got = {n: inbox.payloads(n) for n in inbox.names()}
+        assert all(b"forged by the controller" not in inbox.payloads(n) for n in names), got
     # denied: the controller received none of raw, periods, windows, modes (the only
     # samples of those names it holds are its own, delivered inside its own session)
     for n in ("raw", "periods", "windows", "modes"):
@@ -306,11 +279,11 @@ def test_afm_up_secure_runs_the_pipeline_for_a_read_only_controller(tmp_path) ->
             raise AssertionError(f"the {role} never joined {ep}")
 
         ctl, inst = join("controller"), join("instrument")
-        to_ctl = Inbox(ctl, keys.key(INSTRUMENT, "status/*"), keys.key(INSTRUMENT, keys.RAW))
-        to_inst = Inbox(inst, keys.key(INSTRUMENT, keys.RAW))
+        to_ctl = Tap(ctl, "status/*", keys.RAW, instrument=INSTRUMENT)
+        to_inst = Tap(inst, keys.RAW, instrument=INSTRUMENT)
         services = {"status/fpga_sim", "status/featurizer", "status/router"}
-        assert to_ctl.wait(lambda s: services <= s.names(), 120), (to_ctl.names(), proc.poll())
-        assert to_inst.wait(lambda s: bool(s.payloads("raw")), 60)
+        to_ctl.wait(lambda s: services <= s.names(), 120, "every status", proc.poll)
+        to_inst.wait(lambda s: bool(s.payloads("raw")), 60, "raw at the instrument")
         st = m.decode(to_ctl.payloads("status/featurizer")[-1], expect=m.Status).msg
         assert st.service == "featurizer"
         assert to_ctl.payloads("raw") == [], "the controller received raw data"

@@ -5,9 +5,7 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import threading
 import time
-from collections import Counter
 
 import numpy as np
 import pytest
@@ -16,54 +14,9 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.transport import QueryError, Session, TransportConfig, free_endpoint
 from services.bench import stream_commands
-from tests.helpers import log_of, poll, spawn
+from tests.helpers import Tap, log_of, poll, spawn
 
 SWEEP = ["--start-hz", "165000", "--stop-hz", "167000", "--step-hz", "500", "--dwell", "0.004"]
-
-
-class Listener:
-    """A test-side peer that collects what the services publish."""
-
-    def __init__(self, endpoint: str, raw: bool = False) -> None:
-        self.session = Session(TransportConfig(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
-        self.lock = threading.Lock()
-        self.count: Counter[str] = Counter()
-        self.periods: list[tuple[m.Message, dict]] = []
-        self.windows: list[tuple[m.Message, dict]] = []
-        self.raw: list[m.RawChunk] = []
-        self.statuses: dict[str, m.Status] = {}
-        self.stopped = threading.Event()
-        names = [keys.PERIODS, keys.WINDOWS, keys.RUN_STOP, keys.TRUTH, "status/*"]
-        if raw:
-            names.append(keys.RAW)
-        for name in names:
-            self.session.subscribe(keys.key("sim0", name), self._on)
-
-    def _on(self, key: str, payload: bytes) -> None:
-        _, name = keys.name_of(key)
-        d = m.decode(payload)
-        with self.lock:
-            self.count[name] += 1
-            if name == keys.PERIODS:
-                self.periods.append((d.msg, {k: v.copy() for k, v in d.arrays.items()}))
-            elif name == keys.WINDOWS:
-                self.windows.append((d.msg, {k: v.copy() for k, v in d.arrays.items()}))
-            elif name == keys.RAW:
-                self.raw.append(d.msg)
-            elif name.startswith("status/"):
-                self.statuses[d.msg.service] = d.msg
-            elif name == keys.RUN_STOP:
-                self.stopped.set()
-
-    def wait_for(self, predicate, timeout: float) -> bool:
-        return poll(lambda: predicate(self), timeout, 0.02, self.lock)
-
-    def control(self, **request) -> m.ControlReply:
-        replies = self.session.query(keys.key("sim0", keys.CONTROL), json.dumps(request).encode())
-        return m.ControlReply.model_validate_json(replies[0])
-
-    def close(self) -> None:
-        self.session.close()
 
 
 def start(cmd: list[str]) -> subprocess.Popen:
@@ -87,10 +40,9 @@ def pipeline(request):
     cmds = stream_commands(ep, [*SWEEP, *extra], 131072)
     fpga = start(cmds["fpga_sim"])
     feat = start([*cmds["featurizer"], "--thin", "10"])
-    listener = Listener(ep, raw=True)
+    listener = Tap(ep)
     try:
-        ready = listener.wait_for(lambda s: {"fpga_sim", "featurizer"} <= set(s.statuses), 60)
-        assert ready, "services did not come up"
+        listener.wait(lambda s: s.status("fpga_sim") and s.status("featurizer"), 60, "services up")
         yield listener, {"fpga_sim": fpga, "featurizer": feat}
     finally:
         listener.close()
@@ -99,33 +51,35 @@ def pipeline(request):
                 p.kill()
 
 
-def _cat(parts, name):
-    return np.concatenate([a[name] for _, a in parts])
+def _cat(parts: list[m.Decoded], name: str) -> np.ndarray:
+    return np.concatenate([d.arrays[name] for d in parts])
 
 
 def test_every_period_accounted_for_across_processes(pipeline) -> None:
     listener, procs = pipeline
     reply = listener.control(command="start")
     assert reply.ok and reply.state == "running"
-    assert listener.stopped.wait(60)
+    listener.wait(lambda s: s.count(keys.RUN_STOP), 60, "the run's stop")
     total = None
     # the featurizer has every chunk the emulator published: wait for its last periods
-    assert listener.wait_for(
-        lambda s: s.statuses["featurizer"].counters.get("chunks_ok", 0) == len(s.raw) > 0, 30
+    listener.wait(
+        lambda s: s.counter("featurizer", "chunks_ok") == s.count(keys.RAW) > 0,
+        30,
+        "the featurizer's chunks_ok at the raw chunks heard",
     )
-    raw = sorted(listener.raw, key=lambda c: c.seq)
+    raw = sorted((d.msg for d in listener.messages(keys.RAW)), key=lambda c: c.seq)
     assert [c.seq for c in raw] == list(range(len(raw)))
     total = sum(c.n_samples for c in raw)
-    index = _cat(listener.periods, "period_index")
+    index = _cat(listener.messages(keys.PERIODS), "period_index")
     index.sort()
     np.testing.assert_array_equal(index, np.arange(index[0], index[0] + index.size))
     # periods in the samples sent: whole drive cycles, less the first (no left margin)
     # and the one still open at the end
     cycles = sum(c.n_samples * c.drive_frequency_hz / c.sample_rate_hz for c in raw)
     assert abs(index.size - cycles) <= 3
-    windows = _cat(listener.windows, "period_index")
+    windows = _cat(listener.messages(keys.WINDOWS), "period_index")
     np.testing.assert_array_equal(np.sort(windows), index[index % 10 == 0])
-    status = listener.statuses["featurizer"]
+    status = listener.status("featurizer")
     assert status.counters.get("gaps", 0) == 0 and status.counters.get("rejected", 0) == 0
     assert status.counters["samples_in"] == total
     # how many came through shared memory is counted (afm bench stream reports it) but not
@@ -140,16 +94,16 @@ def test_every_period_accounted_for_across_processes(pipeline) -> None:
 def test_a_dropped_chunk_is_reported_and_no_window_spans_it(pipeline) -> None:
     listener, procs = pipeline
     assert listener.control(command="start").ok
-    assert listener.stopped.wait(60)
-    assert listener.wait_for(lambda s: s.statuses["featurizer"].counters.get("gaps", 0) == 1, 30)
-    raw = {c.seq: c for c in listener.raw}
+    listener.wait(lambda s: s.count(keys.RUN_STOP), 60, "the run's stop")
+    listener.wait(lambda s: s.counter("featurizer", "gaps") == 1, 30, "one gap at the featurizer")
+    raw = {d.msg.seq: d.msg for d in listener.messages(keys.RAW)}
     assert 7 not in raw and 6 in raw and 8 in raw
     hole = (raw[6].first_sample + raw[6].n_samples, raw[8].first_sample)
-    starts = _cat(listener.windows, "start_sample")
+    starts = _cat(listener.messages(keys.WINDOWS), "start_sample")
     assert not np.any((starts + 1600 > hole[0]) & (starts < hole[1]))
-    pstarts = _cat(listener.periods, "start_sample")
+    pstarts = _cat(listener.messages(keys.PERIODS), "start_sample")
     assert not np.any((pstarts + 1600 > hole[0]) & (pstarts < hole[1]))
-    assert listener.statuses["featurizer"].counters["samples_lost"] == hole[1] - hole[0]
+    assert listener.status("featurizer").counters["samples_lost"] == hole[1] - hole[0]
     for proc in procs.values():
         assert stop(proc) == 0
 
@@ -175,7 +129,7 @@ def test_control_commands_and_clear_errors(pipeline) -> None:
         if not reply.ok:
             raise QueryError(reply.error)
     assert listener.control(command="start").ok
-    assert listener.stopped.wait(60)
+    listener.wait(lambda s: s.count(keys.RUN_STOP), 60, "the run's stop")
     for proc in procs.values():
         assert stop(proc) == 0
 
@@ -187,16 +141,18 @@ def test_malformed_payloads_over_the_wire_are_counted_and_survived(pipeline) -> 
     pub = listener.session.publisher(keys.key("sim0", keys.RAW))
     for make in MALFORMED.values():
         pub.put(make())
-    assert listener.wait_for(
-        lambda s: s.statuses["featurizer"].counters.get("rejected", 0) == len(MALFORMED), 30
+    listener.wait(
+        lambda s: s.counter("featurizer", "rejected") == len(MALFORMED),
+        30,
+        f"the featurizer's {len(MALFORMED)} rejected",
     )
-    counters = listener.statuses["featurizer"].counters
+    counters = listener.status("featurizer").counters
     assert len([k for k in counters if k.startswith("rejected_")]) >= 6
     # still alive and working: a real run goes through afterwards
     assert procs["featurizer"].poll() is None
     assert listener.control(command="start").ok
-    assert listener.stopped.wait(60)
-    assert listener.wait_for(lambda s: len(s.periods) > 0, 30)
+    listener.wait(lambda s: s.count(keys.RUN_STOP), 60, "the run's stop")
+    listener.wait(lambda s: s.count(keys.PERIODS) > 0, 30, "periods after the malformed")
     for proc in procs.values():
         assert stop(proc) == 0
 
