@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from afm_core import foxglove_views as views
-from afm_core import keys
+from afm_core import keys, pipeline
 from afm_core import messages as m
 from afm_core.transport import Session, TransportConfig, free_endpoint
 from services.bench import stream_commands
@@ -197,7 +197,7 @@ def bridge_cmd(endpoint: str, *extra: str) -> list[str]:
     return [
         sys.executable,
         "-m",
-        "services.foxglove",
+        pipeline.FOXGLOVE.module,
         "-e",
         endpoint,
         "--port",

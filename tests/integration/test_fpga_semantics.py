@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from afm_core import keys
+from afm_core import keys, pipeline
 from afm_core import messages as m
 from afm_core.transport import Session, TransportConfig, free_endpoint
 from tests.helpers import Tap, log_of, spawn
@@ -18,7 +18,7 @@ from tests.integration.test_stream import stop
 
 #: a tenth of the real rate, so the test's own peers do not load a CI machine
 FS = 25e6
-FPGA = [sys.executable, "-m", "services.fpga_sim", "-q", "--log-level", "WARNING"]
+FPGA = [sys.executable, "-m", pipeline.FPGA_SIM.module, "-q", "--log-level", "WARNING"]
 FPGA += ["--sample-rate", str(FS), "--chunk", "65536", "--start-hz", "165000"]
 FPGA += ["--stop-hz", "167000", "--step-hz", "1000", "--dwell", "0.02"]
 

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from afm_core import keys
+from afm_core import keys, pipeline
 from afm_core import messages as m
 from afm_core.model.predictor import DEFAULT_MODEL
 from services.bench import stream_commands
@@ -33,7 +33,7 @@ def inference_cmd(endpoint: str, *extra: str) -> list[str]:
     return [
         sys.executable,
         "-m",
-        "services.inference",
+        pipeline.INFERENCE.module,
         "-e",
         endpoint,
         "--log-level",

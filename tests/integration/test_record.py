@@ -12,7 +12,7 @@ from collections import defaultdict
 
 import pytest
 
-from afm_core import keys
+from afm_core import keys, pipeline
 from afm_core import messages as m
 from afm_core.transport import TransportConfig
 from replay import mcap_io
@@ -21,7 +21,7 @@ from tests.foxglove_check import foxglove_readable
 from tests.helpers import Tap, log_of
 from tests.integration.test_stream import SWEEP, free_endpoint, start, stop
 
-RECORDER = [sys.executable, "-m", "services.recorder", "--log-level", "WARNING"]
+RECORDER = [sys.executable, "-m", pipeline.RECORDER.module, "--log-level", "WARNING"]
 
 
 @pytest.fixture

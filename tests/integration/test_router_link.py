@@ -19,7 +19,7 @@ import time
 
 import pytest
 
-from afm_core import keys
+from afm_core import keys, pipeline
 from afm_core.transport import TransportConfig, free_endpoint
 from tests import helpers
 from tests.helpers import Tap
@@ -76,8 +76,8 @@ def router_cmd(*listen: str) -> list[str]:
 def client_cmds(endpoint: str) -> dict[str, list[str]]:
     c = ["-m", "client", "-e", endpoint, "--log-level", "WARNING"]
     return {
-        "fpga_sim": [PY, "-m", "services.fpga_sim", *c, *STREAM],
-        "featurizer": [PY, "-m", "services.featurizer", *c, "--thin", "10"],
+        "fpga_sim": [PY, "-m", pipeline.FPGA_SIM.module, *c, *STREAM],
+        "featurizer": [PY, "-m", pipeline.FEATURIZER.module, *c, "--thin", "10"],
     }
 
 

@@ -13,6 +13,7 @@ import sys
 import time
 
 from afm_core import messages as m
+from afm_core import pipeline
 from afm_core.transport import port_holder, port_in_use
 from tests.helpers import poll
 from tests.integration.test_stream import free_endpoint
@@ -216,7 +217,7 @@ def test_a_service_whose_listen_endpoint_is_taken_says_so_in_one_line() -> None:
         port = held.getsockname()[1]
         ep = f"tcp/127.0.0.1:{port}"
         out = subprocess.run(
-            [sys.executable, "-m", "services.fpga_sim", "-l", ep, "-q"],
+            [sys.executable, "-m", pipeline.FPGA_SIM.module, "-l", ep, "-q"],
             capture_output=True,
             text=True,
             timeout=120,
