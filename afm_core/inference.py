@@ -247,6 +247,7 @@ class InferenceNode(Node):
     analysed when ``poll`` finds one due; ``latency`` holds window publish -> flags."""
 
     STAGE = INFERENCE
+    CONFIG = InferenceConfig
 
     def __init__(
         self,

@@ -29,6 +29,7 @@ from collections.abc import Callable
 from typing import ClassVar
 
 import numpy as np
+from pydantic import BaseModel
 
 from afm_core import keys
 from afm_core import messages as m
@@ -44,6 +45,8 @@ class Node:
     """The base of the pipeline's nodes (see the module)."""
 
     STAGE: ClassVar[Stage]
+    #: the settings model the node is built with (its service makes flags of it)
+    CONFIG: ClassVar[type[BaseModel]]
 
     def __init__(self, on_reject: Callable[[str, str], None] | None = None) -> None:
         self.counters: Counter[str] = Counter()

@@ -74,6 +74,7 @@ class FeaturizerNode(Node):
     (``process``, or ``process_payload`` for one raw payload), periods and windows out."""
 
     STAGE = FEATURIZER
+    CONFIG = FeaturizerConfig
 
     def __init__(
         self,

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 import numba as nb
 import numpy as np
@@ -35,6 +35,7 @@ from scipy.signal import resample
 
 from afm_core import keys
 from afm_core import messages as m
+from afm_core.pipeline import FPGA_SIM, Stage
 from afm_core.sim.params import SimParams
 from afm_core.sim.sweep import SweepResult, run_sweep, sweep_count, sweep_omegas
 from afm_core.sim.truth import ModeRule
@@ -293,12 +294,20 @@ Frame = tuple[str, m.Message, bytes | bytearray]
 class FpgaEmulator:
     """Plays a sweep table as raw chunks. Pure: time comes in, messages go out.
 
+    The source of the pipeline (:data:`afm_core.pipeline.FPGA_SIM`), not a
+    :class:`afm_core.node.Node`: it has no input, one emulator plays one run, and it
+    writes each chunk's frame in place (no copy on the way to the wire), so its service
+    owns the clock and the control queryable and asks it for :meth:`frames` when a
+    chunk is due.
+
     :meth:`frames` returns the (key name, message, payload) triples to publish for the
     next chunk: a Truth first when a sweep step begins, then the RawChunk, its frame
     written in place and sealed; an empty list once the plan's repeats are done.
     :meth:`skip` is an overrun: the ADC's samples of whole chunks that were never handed
     over; the next chunk says how many (``overrun_samples``) and starts after them.
     """
+
+    STAGE: ClassVar[Stage] = FPGA_SIM
 
     def __init__(
         self,

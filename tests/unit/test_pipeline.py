@@ -20,6 +20,16 @@ def test_every_input_is_some_stages_output_and_the_keys_agree() -> None:
     assert [s.name for s in pipeline.STAGES if s.hub] == ["fpga_sim"]
 
 
+def test_what_the_emulator_emits_is_what_its_stage_declares(small_table) -> None:
+    from afm_core.sim.fpga import AdcConfig, FpgaEmulator
+
+    plan, table = small_table
+    emu = FpgaEmulator(table, AdcConfig(chunk_samples=65536), plan, "sim0", "r1")
+    declared = {p.name: p.message for p in pipeline.FPGA_SIM.outputs}
+    out = [f for _ in range(6) for f in emu.frames(1000)]
+    assert out and all(isinstance(msg, declared[name]) for name, msg, _ in out)
+
+
 def test_a_broken_declaration_is_said_in_words() -> None:
     orphan = dataclasses.replace(pipeline.INFERENCE, inputs=(pipeline.PERIODS,))
     twice = dataclasses.replace(pipeline.FEATURIZER, name="featurizer2")
@@ -33,8 +43,16 @@ def test_a_broken_declaration_is_said_in_words() -> None:
 
 
 def test_each_node_implements_its_stage() -> None:
-    assert FeaturizerNode.STAGE is pipeline.FEATURIZER
-    assert InferenceNode.STAGE is pipeline.INFERENCE
+    from afm_core.features.node import FeaturizerConfig
+    from afm_core.inference import InferenceConfig
+    from afm_core.sim.fpga import FpgaEmulator
+
+    assert (
+        pipeline.FEATURIZER,
+        FeaturizerConfig,
+    ) == (FeaturizerNode.STAGE, FeaturizerNode.CONFIG)
+    assert (pipeline.INFERENCE, InferenceConfig) == (InferenceNode.STAGE, InferenceNode.CONFIG)
+    assert FpgaEmulator.STAGE is pipeline.FPGA_SIM
     node = FeaturizerNode()
     assert set(node._seq_out) == {p.name for p in pipeline.FEATURIZER.outputs}
 
