@@ -44,7 +44,7 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.config import UserError, output_folder
 from replay import mcap_io
-from replay.analyze import Flags
+from replay.offline import Flags, analysis_of
 
 #: at most this many periods are drawn in the frequency response (every k-th beyond)
 MAX_POINTS = 40_000
@@ -141,7 +141,7 @@ class WindowFlags:
 
 def window_flags(modes: list[m.Modes]) -> WindowFlags | None:
     """The alert source's flags of each mode (``both``: qrnn and harmonic agree), from
-    the Modes flattened as ``afm analyze`` flattens them (``analyze.Flags``)."""
+    the Modes flattened as ``afm analyze`` flattens them (``offline.Flags``)."""
     if not modes:
         return None
     f = Flags()
@@ -617,9 +617,7 @@ def make_report(
     )
     analysis = None
     if analyze and not run.modes:
-        from replay import analyze as an
-
-        a = an.analysis_of(path)
+        a = analysis_of(path)
         run.modes = [x for x in a.modes if x.run_id == run_id]
         run.alerts = [x for x in a.alerts if x.run_id == run_id]
         analysis = "offline (replay.analyze)"

@@ -14,7 +14,7 @@ from afm_core import messages as m
 from afm_core.features.node import FeaturizerConfig, FeaturizerNode
 from afm_core.inference import InferenceConfig, InferenceNode
 from afm_core.sim.fpga import AdcConfig, FpgaEmulator
-from replay import analyze, mcap_io, report
+from replay import analyze, compare, mcap_io, report
 from replay.report import directions, make_report
 from tests.unit.test_inference import build_tiny_model
 
@@ -93,7 +93,7 @@ def test_offline_analysis_reproduces_the_recorded_flags(recorded, tiny):
     # flushed by message time (2 ms of publish time: every other chunk), other batches
     t = analyze.run(rec, config, batches="time")["live"]
     assert t["flags_equal"] == t["windows_compared"] == live["windows"]
-    assert t["probability_max_abs_diff"] <= analyze.PROBABILITY_TOLERANCE
+    assert t["probability_max_abs_diff"] <= compare.PROBABILITY_TOLERANCE
 
 
 def test_report_writes_every_figure_and_a_page_that_links_them(tmp_path, recorded):
