@@ -1,6 +1,6 @@
 """report: the figures of a recorded run as PNG files and one HTML page.
 
-    python -m replay.report FILE [-o DIR] --help     (or: afm report --help)
+    afm report FILE [-o DIR] --help
 
 From what a recording holds (nothing is re-computed unless ``--analyze``):
 
