@@ -587,6 +587,14 @@ class InferenceNode(Node):
         wins = batch.windows
         nrmse, lag, transitions = [], [], []
         forecast_of = dict(zip(batch.forecast_rows.tolist(), batch.forecast, strict=True))
+        # per window: each source's probability as a float, u as float64 (float32 squares
+        # of finite windows overflow to inf) and its peak-to-peak, converted once a batch
+        probs = {
+            mode: {s: v.tolist() for s, v in by_source.items()}
+            for mode, by_source in batch.probs.items()
+        }
+        u = batch.x[:, :, 0].astype(np.float64)
+        ptp = np.ptp(u, axis=1).tolist()
         for i, w in enumerate(wins):
             self.latency.add(now_ns - w.t_ns)
             if w.run_id != self._run:  # its run ended while it waited
@@ -605,13 +613,13 @@ class InferenceNode(Node):
                 self.counters["resets_gap"] += 1
                 transitions += [t for d in self.debouncers.values() if (t := d.reset("gap", w))]
                 self._last_forecast = None
-            err, behind = self._forecast_error(w)
+            err, behind = self._forecast_error(w, u[i], ptp[i])
             nrmse.append(err)
             lag.append(behind)
             if i in forecast_of:
                 self._last_forecast = (w.period_index + 1, forecast_of[i][:, 0])
             for mode, d in self.debouncers.items():
-                t = d.update({s: float(v[i]) for s, v in batch.probs[mode].items()}, w)
+                t = d.update({s: v[i] for s, v in probs[mode].items()}, w)
                 if t:
                     transitions.append(t)
                 if d.active:  # over windows_analysed: the share of the time it was on
@@ -658,12 +666,14 @@ class InferenceNode(Node):
             )
         return out + self._alerts(transitions, now_ns)
 
-    def _forecast_error(self, w: Window) -> tuple[float | None, int | None]:
+    def _forecast_error(
+        self, w: Window, u: np.ndarray, ptp: float
+    ) -> tuple[float | None, int | None]:
+        """(NRMSE of the last forecast against window ``w``, whose u float64 (N,) and
+        peak-to-peak are given, and the periods between them); None without a forecast."""
         if self._last_forecast is None:
             return None, None
         of, u_hat = self._last_forecast
-        u = w.x[0].astype(np.float64)  # float32 squares of finite windows overflow to inf
-        ptp = float(np.ptp(u))
         if ptp <= 0:
             return None, w.period_index - of
         return float(np.sqrt(np.mean((u - u_hat) ** 2)) / ptp), w.period_index - of

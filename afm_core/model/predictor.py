@@ -19,8 +19,16 @@ import torch
 
 from afm_core.config import UserError, input_file
 from afm_core.model import export
+from afm_core.model.qrnn import CHUNKED_BELOW
 from afm_core.model.shipped import DEFAULT_MODEL
 from afm_core.model.transforms import Normalisation, target_io
+
+#: (window x time step) rows a model call aims at when a batch may be cut along time, and
+#: the fewest steps a slice has (each call costs its own launches): 30 steps of 32 windows
+#: keep each layer's taps and gates in cache (measured: the shipped 3 x 64 model on 32 x
+#: 300, one thread, 54 ms in one call, 43 ms in ten slices of 30 steps, no faster in 20)
+CALL_ROWS = 1024
+MIN_SPAN = 30
 
 
 class ModelMismatch(ValueError):  # noqa: N818 (a mismatch, not a bug)
@@ -94,15 +102,61 @@ class Predictor:
         """(network input, what to add back to its denormalised output)."""
         return target_io(x, self.target, self.horizon)
 
+    def _span(self, batch: int, steps: int) -> int:
+        """Time steps a model call takes: slices of about ``CALL_ROWS`` rows where that is
+        exact, else the whole window. Exact when the network pools with its plain loop at
+        this batch (pool_block 0, or -1 and batch x hidden >= CHUNKED_BELOW, the rule the
+        artifact's ``auto_block`` applies): carrying the state from slice to slice then
+        repeats the one pass step for step, and every GEMM row is the same dot products
+        (checked bit for bit in tests/unit/test_predictor_slices.py). The chunked scan's
+        blocks depend on the length, so its results would change in the last bits."""
+        cfg = self.manifest.get("model", {})
+        pool, hidden = cfg.get("pool_block"), cfg.get("hidden", 0)
+        if not (pool == 0 or (pool == -1 and batch * hidden >= CHUNKED_BELOW)):
+            return steps
+        slices = max(1, min(-(-batch * steps // CALL_ROWS), steps // MIN_SPAN))
+        return max(1, -(-steps // slices))
+
+    def _forward(
+        self, xin: np.ndarray, state: list[torch.Tensor] | None, cells: bool
+    ) -> tuple[torch.Tensor, np.ndarray | None, list[torch.Tensor]]:
+        """The network over normalised windows xin float32 (B, T, n), in slices along time
+        (:meth:`_span`): (its forecast, every layer's cells side by side float32
+        (B, T, L m) if asked for, the state after the last step)."""
+        batch, steps = xin.shape[:2]
+        span = self._span(batch, steps)
+        t = torch.from_numpy(xin)
+        out: np.ndarray | None = None
+        with torch.inference_mode():
+            for lo in range(0, max(steps, 1), span):
+                y, c, state = self.module(t[:, lo : lo + span], state)
+                if not cells:
+                    continue
+                if out is None:
+                    out = np.empty((batch, steps, sum(ci.shape[2] for ci in c)), np.float32)
+                col = 0
+                for ci in c:
+                    out[:, lo : lo + span, col : col + ci.shape[2]] = ci.numpy()
+                    col += ci.shape[2]
+        return y, out, state
+
     def __call__(self, x: np.ndarray, state: list[torch.Tensor] | None = None) -> Step:
         """Forecast after windows x float32 (B, N, 2) in nm and nm/s."""
+        y, cells, new_state = self._run(x, state, cells=True)
+        assert cells is not None
+        return Step(y, cells, new_state)
+
+    def _run(
+        self, x: np.ndarray, state: list[torch.Tensor] | None, cells: bool
+    ) -> tuple[np.ndarray, np.ndarray | None, list[torch.Tensor]]:
+        """(forecast float32 (B, horizon, 2) in nm and nm/s, the cells if asked for, the
+        state to carry) after windows x float32 (B, N, 2)."""
         x = np.asarray(x, np.float32)
         xin, back = self._io(x)
-        with torch.inference_mode():
-            y, cells, new_state = self.module(torch.from_numpy(self.norm.apply(xin)), state)
+        y, c, new_state = self._forward(self.norm.apply(xin), state, cells)
         y = y.numpy() * np.asarray(self.out_norm.scale, np.float32)
         y += np.asarray(self.out_norm.offset, np.float32) + back
-        return Step(y.astype(np.float32), torch.cat(cells, dim=2).numpy(), new_state)
+        return y.astype(np.float32), c, new_state
 
     def next_period(self, x: np.ndarray, periods: int = 1) -> np.ndarray:
         """The paper's rolling forecast (Appendix A.2): predict ``horizon`` points, slide
@@ -112,7 +166,7 @@ class Predictor:
         out = []
         need = periods * self.points
         while sum(o.shape[1] for o in out) < need:
-            y = self(window).forecast
+            y = self._run(window, None, cells=False)[0]  # the cells are not needed
             out.append(y)
             window = np.concatenate([window[:, self.horizon :], y], axis=1)
         return np.concatenate(out, axis=1)[:, :need]
