@@ -8,7 +8,9 @@ outputs, and the inference node's partial batches are flushed when the next wind
 message comes ``batch_ms`` or more after the oldest queued window (the live service
 flushes on its clock at that time; the windows are the same, only the publish time
 differs). The offline queue holds every window (nothing is dropped: there is no real
-time to keep up with).
+time to keep up with). The wiring is the pipeline's (afm_core/pipeline.py): what the
+file gives the nodes is the source's keys (raw, run/start), each to every stage run
+here that reads it, and a stage's outputs go on to the stages that read them.
 
 :class:`Flags` is the one flattening of Modes messages (``afm analyze`` compares them,
 ``afm report`` draws them); :class:`Analysis` holds the nodes and what they produced.
@@ -28,13 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
-from afm_core import keys
+from afm_core import keys, pipeline
 from afm_core import messages as m
 from afm_core.features.node import FeaturizerConfig, FeaturizerNode
 from replay import mcap_io
 
 #: what the offline queue holds (the live default, 128, is sized for latency)
 OFFLINE_QUEUE = 10_000_000
+#: what the file gives the nodes run here: the source's keys (the nodes make the rest)
+SOURCE = frozenset(p.name for p in pipeline.FPGA_SIM.outputs)
 TOPICS = [
     f"{keys.PREFIX}/*/{n}"
     for n in (
@@ -224,21 +228,19 @@ class Analysis:
             self._next_end += 1
 
     def feed(self, rec: mcap_io.Record) -> None:
-        """One recorded message (any topic of :data:`TOPICS`)."""
+        """One recorded message (any topic of :data:`TOPICS`): the source's keys go to
+        the stages run here that read them, as the pipeline wires them (the featurizer's
+        windows on to inference); the live outputs recorded are kept for comparison."""
         name = keys.name_of(rec.topic)[1]
         self.counts[name] += 1
         if name == keys.RAW:
-            self._now = now = rec.publish_time
+            self._now = rec.publish_time
             if not self.sample_rate_hz:
                 with contextlib.suppress(m.MessageError):  # the featurizer counts it
                     self.sample_rate_hz = m.decode(rec.data, expect=m.RawChunk).msg.sample_rate_hz
-            for out_name, msg, arrays in self.featurizer.process(name, rec.data, now):
-                if out_name == keys.WINDOWS:
-                    self._windows(msg, arrays, now)
-        elif name == keys.RUN_START:  # as the live services hear it: its run is followed
-            self.featurizer.process(name, rec.data, self._now)
-            self.inference.process(name, rec.data, self._now)
-        elif name == keys.TRUTH:
+        if name in SOURCE:
+            self._deliver(name, rec.data, self._now)
+        if name == keys.TRUTH:
             self.truth.append(m.decode(rec.data, expect=m.Truth).msg)
         elif name == keys.ALERTS:
             self.live_alerts.append(m.decode(rec.data, expect=m.Alert).msg)
@@ -249,6 +251,17 @@ class Analysis:
                 self.recorded_crc[(d.msg.run_id, int(p))] = _crc(w)
         elif name == "status/inference":
             self.live_status = json.loads(rec.data)
+
+    def _deliver(self, name: str, payload: bytes, now: int) -> None:
+        """A payload of the source to every stage run here that reads it, and what they
+        make to the stages that read that (the featurizer's windows to inference, through
+        its thread when it has one)."""
+        if self.featurizer.STAGE.reads(name):
+            for out_name, msg, arrays in self.featurizer.process(name, payload, now):
+                if self.inference.STAGE.reads(out_name):
+                    self._windows(msg, arrays, now)
+        if self.inference.STAGE.reads(name):  # run/start: as the live services hear it
+            self.inference.process(name, payload, now)
 
     def finish(self) -> None:
         """Analyse what is still queued, then clear what is active (as a stopping service)."""
