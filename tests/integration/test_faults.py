@@ -7,7 +7,6 @@ count); the recording stays valid; modes and alerts resume.
 
 from __future__ import annotations
 
-import itertools
 import os
 import signal
 import subprocess
@@ -22,9 +21,18 @@ from tests.helpers import Tap
 
 
 def restarts(w: Tap, service: str) -> int:
-    """How often ``service`` restarted: its uptime went back from one Status to the next."""
-    up = [d.msg.uptime_s for d in w.messages(f"status/{service}")]
-    return sum(later < earlier for earlier, later in itertools.pairwise(up))
+    """How often ``service`` restarted: the processes its Status came from (each beat
+    carries its pid), less one. Not "its uptime went back from one beat to the next": a
+    peer mesh that reroutes after a peer dies can deliver a beat late, and one beat out
+    of order counted as a second restart."""
+    pids = {d.msg.gauges.get("pid") for d in w.messages(f"status/{service}")}
+    return max(len(pids) - 1, 0)
+
+
+def beats(w: Tap, service: str) -> str:
+    """(pid, uptime) of every Status of ``service`` heard, in arrival order: what a
+    failed wait on a restart shows."""
+    return str([(d.msg.gauges.get("pid"), d.msg.uptime_s) for d in w.messages(f"status/{service}")])
 
 
 def pid_of(service: str, port: int) -> int:
@@ -74,7 +82,12 @@ def test_kill_9_each_service_in_turn_under_afm_up(tmp_path) -> None:
             )
             before = {f: watch.count(f) for f in (keys.WINDOWS, keys.MODES)}
             os.kill(pid_of(name, port), signal.SIGKILL)
-            watch.wait(lambda w, n=name: restarts(w, n) == 1, 120, f"{name} back")
+            watch.wait(
+                lambda w, n=name: restarts(w, n) == 1,
+                120,
+                f"{name} back",
+                lambda n=name: f"{n}'s beats: {beats(watch, n)}",
+            )
             # what flows downstream of it resumes
             flow = keys.WINDOWS if name in ("fpga_sim", "featurizer") else keys.MODES
             watch.wait(lambda w, f=flow, b=before: w.count(f) > b[f] + 20, 120, flow)
