@@ -1,7 +1,8 @@
 """What the Foxglove bridge shows: the instrument's messages reduced to a few thousand
 points a second a person can watch. Pure: no I/O, no clock (times come with the calls).
 
-Three views, each a pydantic model (its JSON Schema is the Foxglove channel's schema):
+Four views, each a pydantic model (its JSON Schema is the Foxglove channel's schema);
+the live bridge shows the first three, a recording holds all four (:class:`Previews`):
 
 - :class:`DeflectionEnvelope`: the raw deflection as a min/max envelope, one point per
   ``1 / buckets_per_s`` of *sample* time (default 1 ms: 2000 numbers a second, min and
@@ -17,6 +18,8 @@ Three views, each a pydantic model (its JSON Schema is the Foxglove channel's sc
   of the sweep.
 - :class:`ModeFlagsView`: the last window of each Modes batch, flattened (mode 2 and 3
   probability and flag of the alert source, every source's probability).
+- :class:`Orbit`: one window the model read, or the period it forecast: u and u-dot
+  against drive phase (recordings only: ``windows`` and ``pred`` are not the bridge's).
 
 Input that cannot be shown (NaN, a sample rate that would make a bucket per sample, a
 time that does not fit a log time) raises :class:`afm_core.messages.MessageError` with a
@@ -202,7 +205,11 @@ class RateGate:
 
     def take(self, now_s: float) -> bool:
         if self._t is not None:
-            self._tokens = min(self.burst, self._tokens + (now_s - self._t) * self.rate)
+            # a time that goes back (after one message stamped hours ahead, a clock
+            # stepped) adds nothing and becomes the new reference: the bucket never goes
+            # below empty, nor waits for that future
+            dt = max(0.0, now_s - self._t)
+            self._tokens = min(self.burst, self._tokens + dt * self.rate)
         self._t = now_s
         if self._tokens >= 1.0 - 1e-6:  # one exactly 1 / rate after the last passes
             self._tokens -= 1.0
@@ -479,9 +486,10 @@ def orbit(msg: m.PeriodWindows | m.Forecast, arrays: dict[str, np.ndarray], row:
 
 
 class Previews:
-    """The views of one instrument's recorded messages, on the live bridge's topics: what
-    a recording shows in Foxglove beside its binary topics (raw, periods, windows, pred),
-    whose frames no viewer decodes; and the mode flags, flat for plotting.
+    """The views of one instrument's recorded messages, on the live bridge's topics (and
+    orbits, which the bridge does not show, beside them): what a recording shows in
+    Foxglove beside its binary topics (raw, periods, windows, pred), whose frames no
+    viewer decodes; and the mode flags, flat for plotting.
 
     ``add(key, payload)`` takes a message as recorded (its key and bytes) and returns
     ``(topic, log time, view)`` of the points it completes; a key of another kind or

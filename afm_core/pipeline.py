@@ -90,7 +90,8 @@ INFERENCE = Stage(
     inputs=(WINDOWS, RUN_START),
     outputs=(PRED, MODES, ALERTS),
 )
-#: the data flow, source first: the order ``afm up`` starts them in is the reverse
+#: the data flow, source first (``afm up`` starts them in this order, the source held
+#: back until its consumers listen: ``--wait-for``)
 CHAIN: tuple[Stage, ...] = (FPGA_SIM, FEATURIZER, INFERENCE)
 
 _EVERY = (RAW, TRUTH, RUN_START, RUN_STOP, PERIODS, WINDOWS, PRED, MODES, ALERTS)

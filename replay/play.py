@@ -78,14 +78,14 @@ def replay_target(path: str, instrument: str | None) -> str:
 def nobody_listens(instrument: str, connected: bool) -> str:
     """What to do when no subscriber takes the replay, in one line."""
     consumers = (
-        f"start a consumer of instrument {instrument} first, e.g. 'afm foxglove -i "
-        f"{instrument}', 'afm alerts -i {instrument}' or 'afm record -i {instrument}'"
+        f"a consumer of instrument {instrument}: 'afm foxglove -i {instrument}', 'afm alerts "
+        f"-i {instrument}' or 'afm record -i {instrument}'"
     )
     if connected:
-        return f"no subscriber to afm/{instrument}/** on this network: {consumers}"
+        return f"no subscriber to afm/{instrument}/** on this network: start {consumers}"
     return (
         "nothing on this network to replay to (no peer reached): start 'afm up' or "
-        f"'afm router' first (or pass -e ENDPOINT), then {consumers}"
+        f"'afm router' (or give -e the endpoint of one), then {consumers}"
     )
 
 

@@ -123,7 +123,7 @@ def add_settings(
         help_text = (text if default is None else f"{text} (default: {shown})").replace("%", "%%")
         metavar = None
         if "choices" not in kw and kw.get("action") in (None, "extend"):
-            metavar = path.rsplit(".", 1)[-1].upper()
+            metavar = name.lstrip("-").replace("-", "_").upper()  # as the flag reads
         group.add_argument(
             name,
             dest=_DEST + path,
@@ -142,25 +142,49 @@ def add_settings(
 
 def _put(values: dict[str, Any], path: str, value: Any) -> None:
     *parents, leaf = path.split(".")
-    for p in parents:
+    for i, p in enumerate(parents):
         values = values.setdefault(p, {})
+        if not isinstance(values, dict):  # a file's `debounce = 5` where a table belongs
+            raise ConfigError(f"{'.'.join(parents[: i + 1])} is a table of settings, not a value")
     values[leaf] = value
 
 
 def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in top.items():
-        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
     return out
 
 
+def _env_value(annotation: Any, text: str) -> Any:
+    """An environment variable's text as the field's type reads it: text for a string,
+    a list for a list (JSON, or a,b,c), a scalar written on a command line otherwise."""
+    tp = _unwrap(annotation)[0]
+    if tp is str:
+        return text
+    if typing.get_origin(tp) in (list, tuple):
+        if text.strip().startswith("["):
+            return _parse_value(text)
+        inner = typing.get_args(tp)[0] if typing.get_args(tp) else str
+        parts = [p.strip() for p in text.split(",")]
+        return parts if inner is str else [_parse_value(p) for p in parts]
+    return _parse_value(text)
+
+
 def _from_env(
-    model: type[BaseModel], section: str, env: Mapping[str, str]
+    model: type[BaseModel], section: str, env: Mapping[str, str], refused: tuple[str, ...] = ()
 ) -> tuple[dict[str, Any], list[str]]:
     values: dict[str, Any] = {}
     used = []
     head = f"{ENV_PREFIX}{section.upper().replace('-', '_')}_"
-    paths = {p.upper().replace(".", "__"): p for p, _, _ in _fields(model)}
+    paths = {
+        p.upper().replace(".", "__"): (p, a)
+        for p, a, _ in _fields(model)
+        if not any(p == r or p.startswith(r + ".") for r in refused)
+    }
     for name, text in env.items():
         if not name.startswith(head):
             continue
@@ -168,7 +192,8 @@ def _from_env(
         if key not in paths:
             known = ", ".join(head + k for k in sorted(paths))
             raise ConfigError(f"{name}: no {section} setting of that name; known: {known}")
-        _put(values, paths[key], _parse_value(text))
+        path, annotation = paths[key]
+        _put(values, path, _env_value(annotation, text))
         used.append(name)
     return values, used
 
@@ -196,9 +221,15 @@ def settings_of(
         section_values = table.get(section, {})
         if not isinstance(section_values, dict):
             raise ConfigError(f"{file}: [{section}] must be a table of settings")
+        for path in overrides or {}:  # what the service's own flags set: never the file's
+            if path.split(".")[0] in section_values:
+                raise ConfigError(
+                    f"{file}: [{section}] {path.split('.')[0]} is set by this service's own "
+                    "flags, not in a settings file"
+                )
         values = _merge(values, section_values)
         source = f"{file} [{section}]"
-    from_env, used = _from_env(model, section, env)
+    from_env, used = _from_env(model, section, env, tuple(overrides or ()))
     values = _merge(values, from_env)
     if used:
         source += ", " + ", ".join(used)

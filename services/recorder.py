@@ -470,7 +470,12 @@ class Recorder:
         while (item := self.intake.get(timeout=0)) is not None:
             self.handle(*item)
         if self.views is not None and not self._backing_off():
-            self._write_points(self.views.flush())
+            try:
+                self._write_points(self.views.flush())
+            except (m.MessageError, ValueError) as exc:  # the file is finished all the same
+                reason = getattr(exc, "reason", "unshowable")
+                self.counters[f"view_rejected_{reason}"] += 1
+                self.view_rejects(reason, f"at close: {exc}")
         try:
             self.recording.close()
         except OSError as exc:

@@ -189,7 +189,7 @@ def wanted(args: argparse.Namespace) -> list[Stage]:
     """The stages this ``afm up`` runs: the chain (inference when a model is there or
     given, unless --no-inference), and the observers asked for (--record, --foxglove)."""
     stages = [pipeline.FPGA_SIM, pipeline.FEATURIZER]
-    if args.model or (not args.no_inference and default_model_exists()):
+    if not args.no_inference and (args.model or default_model_exists()):
         stages.append(pipeline.INFERENCE)
     elif not args.no_inference:
         log.warning("no shipped model in this installation: inference not started (--model)")

@@ -66,7 +66,7 @@ class AdcConfig(BaseModel):
         float | None,
         Field(
             description="Photodetector noise: 20 log10 of the RMS of a sine of one gap's "
-            "amplitude over the noise RMS (46 dB = 0.5 %); null for no noise"
+            "amplitude over the noise RMS (46 dB = 0.5 %); inf (null in a file) for no noise"
         ),
     ] = 46.0
     orbit_points: Annotated[
@@ -82,7 +82,11 @@ class AdcConfig(BaseModel):
     @field_validator("snr_db")
     @classmethod
     def _no_noise(cls, v: float | None) -> float | None:
-        return None if v == math.inf else v  # an infinite SNR: no noise at all
+        if v is None or v == math.inf:
+            return None  # an infinite SNR: no noise at all
+        if not -40.0 <= v <= 300.0:  # also NaN; beyond, the noise's size over- or underflows
+            raise ValueError(f"{v} dB: give -40 to 300 dB, or inf for no noise")
+        return v
 
     @property
     def volts_per_lsb(self) -> float:

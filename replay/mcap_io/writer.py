@@ -568,7 +568,7 @@ class Recording:
         if f is None:
             return 0
         self.file = None
-        lost = f.pending_messages - f.pending_views  # views are made again, not lost
+        lost = f.pending_messages - f.pending_views  # views lost are not messages lost
         finished = f.salvage()
         self._done_messages += f.flushed_messages
         self._done_views += f.flushed_by_kind["view"]

@@ -131,3 +131,19 @@ def test_repeats_end_the_plan(small_table) -> None:
     while emu.step(0):
         n += 1
     assert emu.done and n == emu.chunks_per_step * table.result.n_steps
+
+
+def test_an_snr_the_emulator_cannot_play_is_refused_at_once() -> None:
+    """inf is no noise; NaN, -inf or thousands of dB were taken and failed only at run
+    start (a division by zero or an overflow after the orbits were computed)."""
+    import math
+
+    from pydantic import ValidationError
+
+    from afm_core.sim.fpga import AdcConfig
+
+    assert AdcConfig(snr_db=math.inf).snr_db is None
+    assert AdcConfig(snr_db=46.0).snr_db == 46.0
+    for bad in (math.nan, -math.inf, -7000.0, 7000.0):
+        with pytest.raises(ValidationError, match="give -40 to 300 dB"):
+            AdcConfig(snr_db=bad)

@@ -145,4 +145,4 @@ def test_a_replay_nobody_takes_says_what_to_start(tmp_path, capsys) -> None:
     out, err = capsys.readouterr()
     assert json.loads(out.strip().splitlines()[-1])["unmatched"] == 1
     (line,) = [x for x in err.splitlines() if x.startswith("afm replay: error:")]
-    assert "start 'afm up' or 'afm router' first" in line and "-i sim0-replay" in line
+    assert "start 'afm up' or 'afm router'" in line and "-i sim0-replay" in line

@@ -511,3 +511,19 @@ def test_no_views_when_asked(tmp_path) -> None:
     rec.drain_and_close()
     (path,) = rec.recording.paths
     assert io.summarize(path)["views"] == 0
+
+
+def test_a_view_refused_at_close_still_leaves_a_finished_file(tmp_path) -> None:
+    """The envelope's last open bucket is sent at close; one pydantic refuses (a
+    calibration that makes its values infinite) is counted, and the file is finished."""
+    from afm_core import messages as msgs
+
+    rec = Recorder(RecorderSettings(out=str(tmp_path)), "sim0", META)
+    rec.intake.put(RAW, raw_payload(0, n=1000))
+    bad = msgs.decode(raw_payload(1, n=1000))
+    huge = bad.msg.model_copy(update={"volts_per_lsb": 1e300, "nm_per_volt": 1e300})
+    rec.intake.put(RAW, bytes(msgs.encode(huge, {"samples": bad.arrays["samples"]})))
+    rec.drain_and_close()
+    (path,) = rec.recording.paths
+    assert io.is_finished(path) and rec.counts()["written"] == 2
+    assert sum(v for k, v in rec.counts().items() if k.startswith("view_rejected_")) >= 1

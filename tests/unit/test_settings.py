@@ -78,3 +78,39 @@ def test_a_file_key_no_field_takes_is_refused(tmp_path) -> None:
     f.write_text("[demo]\nthinn = 3\n")
     with pytest.raises(ConfigError, match=r"s.toml \[demo\].*thinn: Extra inputs"):
         parse(["--settings", str(f)])
+
+
+def test_the_environment_is_read_as_each_field_reads(tmp_path) -> None:
+    class Paths(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        out: str = "recordings"
+        names: list[str] = ["**"]
+        orders: list[int] = [1, 2]
+
+    def env_parse(env: dict[str, str]) -> Paths:
+        p = argparse.ArgumentParser()
+        add_settings(p, Paths, "p")
+        return settings_of(p.parse_args([]), Paths, "p", env=env)
+
+    got = env_parse({"AFM_P_OUT": "2024", "AFM_P_NAMES": "raw", "AFM_P_ORDERS": "3,6"})
+    assert (got.out, got.names, got.orders) == ("2024", ["raw"], [3, 6])
+    assert env_parse({"AFM_P_OUT": "a,b", "AFM_P_NAMES": '["x", "y"]'}).out == "a,b"
+
+
+def test_a_value_where_a_table_belongs_and_what_own_flags_set_are_refused(tmp_path) -> None:
+    f = tmp_path / "s.toml"
+    f.write_text("[demo]\ninner = 5\n")
+    with pytest.raises(ConfigError, match="inner is a table of settings, not a value"):
+        parse(["--settings", str(f), "--inner-windows", "3"])
+    g = tmp_path / "t.toml"
+    g.write_text("[demo]\nthin = 5\n")
+    p = argparse.ArgumentParser()
+    add_settings(p, Demo, "demo", exclude=("thin",))
+    args = p.parse_args(["--settings", str(g)])
+    with pytest.raises(ConfigError, match="thin is set by this service's own flags"):
+        settings_of(args, Demo, "demo", env={}, overrides={"thin": 7})
+    with pytest.raises(ConfigError, match="AFM_DEMO_THIN: no demo setting"):
+        settings_of(
+            p.parse_args([]), Demo, "demo", env={"AFM_DEMO_THIN": "3"}, overrides={"thin": 7}
+        )
+    assert settings_of(p.parse_args([]), Demo, "demo", env={}, overrides={"thin": 7}).thin == 7
