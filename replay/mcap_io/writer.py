@@ -597,21 +597,26 @@ class Recording:
 
     @property
     def flushed_messages(self) -> int:
-        return self._done_messages + (self.file.flushed_messages if self.file else 0)
+        f = self.file  # once: the status thread reads while the writer rotates
+        return self._done_messages + (f.flushed_messages if f else 0)
 
     @property
     def flushed_bytes(self) -> int:
-        return self._done_bytes + (self.file.flushed_bytes if self.file else 0)
+        f = self.file
+        return self._done_bytes + (f.flushed_bytes if f else 0)
 
     @property
     def pending_messages(self) -> int:
-        return self.file.pending_messages if self.file else 0
+        f = self.file
+        return f.pending_messages if f else 0
 
     @property
     def flushed_views(self) -> int:
         """Of ``flushed_messages``, the views (``write_view``)."""
-        return self._done_views + (self.file.flushed_by_kind["view"] if self.file else 0)
+        f = self.file
+        return self._done_views + (f.flushed_by_kind["view"] if f else 0)
 
     @property
     def pending_views(self) -> int:
-        return self.file.pending_views if self.file else 0
+        f = self.file
+        return f.pending_views if f else 0
