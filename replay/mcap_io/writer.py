@@ -550,10 +550,10 @@ class Recording:
             t = self.file.close(background_sync)
             if t is not None:
                 self._syncs.append(t)
-            self._done_messages += self.file.flushed_messages
-            self._done_views += self.file.flushed_by_kind["view"]
-            self._done_bytes += self.file.flushed_bytes
-            self.file = None
+            f, self.file = self.file, None  # then its counts: never counted twice
+            self._done_messages += f.flushed_messages
+            self._done_views += f.flushed_by_kind["view"]
+            self._done_bytes += f.flushed_bytes
 
     def fail(self) -> int:
         """Give the current file up after a write error; returns the messages it still held
