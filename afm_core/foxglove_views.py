@@ -519,12 +519,19 @@ class Previews:
             )
         }
 
-    def add(self, key: str, payload: bytes | memoryview) -> list[tuple[str, int, View]]:
+    def add(
+        self, key: str, payload: bytes | memoryview, t_ns: int | None = None
+    ) -> list[tuple[str, int, View]]:
+        """``t_ns``: the message's publish time where the caller has read it already
+        (the recorder's peek): a message the rate gates leave out is then not decoded."""
         try:
             instrument, name = keys.name_of(key)
         except ValueError:
             return []
         if instrument != self.instrument or name not in VIEWS:
+            return []
+        gate = self._gates.get(name)
+        if gate is not None and t_ns is not None and not gate.take(t_ns / 1e9):
             return []
         d = m.decode(payload)
         msg, topic = d.msg, self.topics[name]
@@ -533,9 +540,9 @@ class Previews:
         elif isinstance(msg, m.PeriodScalars) and name == keys.PERIODS:
             points = self.response.add(msg, d.arrays)
         elif isinstance(msg, m.Modes) and name == keys.MODES:
-            points = [mode_flags(msg)] if self._gates[name].take(msg.t_ns / 1e9) else []
+            points = [mode_flags(msg)] if t_ns is not None or gate.take(msg.t_ns / 1e9) else []
         elif isinstance(msg, m.PeriodWindows | m.Forecast) and name in (keys.WINDOWS, keys.PRED):
-            take = msg.n_windows and self._gates[name].take(msg.t_ns / 1e9)
+            take = msg.n_windows and (t_ns is not None or gate.take(msg.t_ns / 1e9))
             points = [orbit(msg, d.arrays)] if take else []
         else:
             raise m.MessageError("unexpected_type", f"{msg.SCHEMA} on {key}")

@@ -318,20 +318,19 @@ class Recorder:
         if self._retry_at is not None:
             self._resumed()
         if self.views is not None and info is not None:
-            self._write_views(key, payload)
+            views = self.views
+            self._write_views(key, lambda: views.add(key, payload, info.t_ns))
 
-    def _write_views(self, key: str, payload: bytes) -> None:
-        """The views of a message just recorded (none of its own: it is recorded whatever
-        they make of it; one that cannot be shown is counted ``view_rejected_<reason>``)."""
+    def _write_views(self, what: str, make: Callable[[], list]) -> None:
+        """The views ``make()`` gives (of a message just recorded, or the open ones at
+        close), written; none of its own: a message is recorded whatever they make of it,
+        and one that cannot be shown is counted ``view_rejected_<reason>``."""
         try:
-            points = self.views.add(key, payload)
-        except m.MessageError as exc:
-            self.counters[f"view_rejected_{exc.reason}"] += 1
-            self.view_rejects(exc.reason, f"{key}: {exc}")
-            return
-        except ValueError as exc:  # a view pydantic refuses (a value out of its range)
-            self.counters["view_rejected_unshowable"] += 1
-            self.view_rejects("unshowable", f"{key}: {exc}")
+            points = make()
+        except ValueError as exc:  # MessageError, or a view pydantic refuses
+            reason = getattr(exc, "reason", "unshowable")
+            self.counters[f"view_rejected_{reason}"] += 1
+            self.view_rejects(reason, f"{what}: {exc}")
             return
         self._write_points(points)
 
@@ -470,12 +469,7 @@ class Recorder:
         while (item := self.intake.get(timeout=0)) is not None:
             self.handle(*item)
         if self.views is not None and not self._backing_off():
-            try:
-                self._write_points(self.views.flush())
-            except (m.MessageError, ValueError) as exc:  # the file is finished all the same
-                reason = getattr(exc, "reason", "unshowable")
-                self.counters[f"view_rejected_{reason}"] += 1
-                self.view_rejects(reason, f"at close: {exc}")
+            self._write_views("at close", self.views.flush)  # the file is finished anyway
         try:
             self.recording.close()
         except OSError as exc:
