@@ -149,5 +149,5 @@ def from_sweep(
         period=period,
         omega=r.omega[step],
         ratio=ratio,
-        active=rule.active(r.rms_q)[step],
+        active=rule.active_steps(r)[step],
     )

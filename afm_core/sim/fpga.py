@@ -112,8 +112,11 @@ class SweepTable:
     #: float32[S, TABLE + 1]: each orbit resampled (band-limited, by FFT) onto TABLE
     #: phases, with its phase-0 point repeated at the end: what the emulator reads
     table_nm: np.ndarray = field(init=False, repr=False)
+    #: bool[S, 2]: modes 2 and 3 active at each step, by ``rule`` over the whole sweep
+    active: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        self.active = self.rule.active_steps(self.result)
         tab = resample(self.orbit_nm.astype(np.float64), TABLE, axis=1).astype(np.float32)
         self.table_nm = np.concatenate([tab, tab[:, :1]], axis=1)
 
@@ -394,7 +397,7 @@ class FpgaEmulator:
         r = self.table.result
         i = step.index
         gap = r.nm_per_unit
-        active = self.table.rule.active(r.rms_q[i : i + 1])[0]
+        active = self.table.active[i]
         truth = m.Truth.make(
             instrument=self.instrument,
             run_id=self.run_id,

@@ -29,6 +29,11 @@ class ModeRule(BaseModel):
         r = rms_q[:, 1:] / rms_q[:, :1]
         return r >= np.array([self.mode2_ratio, self.mode3_ratio])
 
+    def active_steps(self, r: SweepResult) -> np.ndarray:
+        """bool[S, 2]: modes 2 and 3 active at every step of sweep ``r`` (the interface
+        every truth rule has: a rule may read a step's neighbours along the sweep)."""
+        return self.active(r.rms_q)
+
     def describe(self) -> str:
         return (
             f"mode 2 active: RMS(q2)/RMS(q1) >= {self.mode2_ratio:g}; "

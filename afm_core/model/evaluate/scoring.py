@@ -70,7 +70,7 @@ def labelled(
     runs = noisy_runs(steady_windows(r), k, noise_nm, rng)
     feats = fl.run_features(runs, run_cells(pred, runs))
     ratio = np.stack([r.ratio(2), r.ratio(3)], axis=1)
-    return Labelled(feats, rule.active(r.rms_q), r.omega, r.direction, ratio)
+    return Labelled(feats, rule.active_steps(r), r.omega, r.direction, ratio)
 
 
 def forecast_skill(
