@@ -222,6 +222,18 @@ class Truth(Message):
     mode2_active: Annotated[bool, _f("Mode 2 active under the rule")]
     mode3_active: Annotated[bool, _f("Mode 3 active under the rule")]
     rule: Annotated[str, _f("The mode-activity rule used")]
+    transient_samples: Annotated[
+        int,
+        _f(
+            "Samples from first_sample on that ring after the frequency step, before the "
+            "motion settles within half an ADC step of the steady orbit (0: none played)",
+            ge=0,
+        ),
+    ] = 0
+    settles: Annotated[
+        bool,
+        _f("False: the motion had not settled when the step ended (a long jump, period-k)"),
+    ] = True
 
 
 class Status(Message):

@@ -32,8 +32,8 @@ from afm_core.sim.fpga import (
     FpgaEmulator,
     SweepTable,
     build_table,
+    build_work,
     check_sweep,
-    plan_steps,
 )
 from afm_core.sim.params import SimParams, preset
 from afm_core.transport import Session, TransportConfig
@@ -89,18 +89,27 @@ class FpgaSimSettings(BaseModel):
     wait_s: Annotated[
         float, Field(description="The longest that wait lasts; then the run starts anyway", ge=0)
     ] = 60.0
+    transients: Annotated[
+        bool,
+        Field(
+            description="Play the motion after every frequency step until it settles, "
+            "integrated at start-up (seconds); false: each step plays its steady orbit "
+            "from its first sample"
+        ),
+    ] = True
     max_sweep_mib: Annotated[
         float,
         Field(
-            description="Memory a sweep's orbits and step buffers may hold, MiB: a sweep of "
-            "more steps is refused before anything is computed",
+            description="Memory a sweep's orbits, step buffers and transients may hold, MiB "
+            "(transients counted as if no step settled): a sweep of more steps is refused "
+            "before anything is computed",
             gt=0,
         ),
-    ] = 512.0
+    ] = 1024.0
 
     @model_validator(mode="after")
     def _playable(self) -> FpgaSimSettings:
-        check_sweep(self.sim, self.adc, self.sweep, self.sweep_budget)
+        check_sweep(self.sim, self.adc, self.sweep, self.sweep_budget, self.transients)
         return self
 
     @property
@@ -139,16 +148,21 @@ def compute_table(
     settings: FpgaSimSettings,
     quiet: bool = False,
     progress: Callable[[int], None] | None = None,
+    workers: int = 1,
 ) -> SweepTable:
-    """The steady orbits of the settings' sweep (a progress bar on stderr unless
-    ``quiet``, or ``progress`` called with 1 after every step); ValueError if some
-    frequency has none (NaN orbits, whose Truth would end the service at its first tick)."""
-    total = plan_steps(settings.sim, settings.sweep)
+    """The steady orbits of the settings' sweep and their transients (a progress bar on
+    stderr unless ``quiet``, or ``progress`` called with 1 after every step's orbit and
+    transient); ValueError if some frequency has none (NaN orbits, whose Truth would end
+    the service at its first tick). workers: threads for the transients (1 while a run
+    plays)."""
+    total = build_work(settings.sim, settings.sweep, settings.transients)
     table = build_table(
         settings.sim,
         settings.sweep,
         settings.adc.orbit_points,
-        progress=progress or progress_bars(quiet)("steady orbits", total),
+        progress=progress or progress_bars(quiet)("orbits and transients", total),
+        adc=settings.adc if settings.transients else None,
+        workers=workers,
     )
     if not (np.isfinite(table.table_nm).all() and np.isfinite(table.result.rms_q).all()):
         raise ValueError("no steady orbit at some of its frequencies")
@@ -181,9 +195,9 @@ class SweepJob:
         t0 = time.monotonic()
         try:
             self.table = compute_table(self.settings, quiet=True, progress=self._step)
-            log.info("sweep computed: %d steps in %.1f s", self.steps, time.monotonic() - t0)
+            log.info("sweep computed in %.1f s", time.monotonic() - t0)
         except Cancelled:
-            self.error = f"cancelled after {self.computed} of {self.steps} orbits"
+            self.error = f"cancelled after {self.computed} of {self.steps} orbits and transients"
         except Exception as exc:  # NaN orbits, memory: the sweep is not put in force
             self.error = f"sweep refused: {exc}"
             log.warning("sweep not put in force: %s", exc)
@@ -326,7 +340,8 @@ class FpgaSim:
         if job is not None and req.command in ("start", "set_sweep"):
             return self._reply(
                 False,
-                f"a sweep is being computed ({job.computed} of {job.steps} orbits): "
+                f"a sweep is being computed ({job.computed} of {job.steps} orbits and "
+                "transients): "
                 "wait for it, or cancel",
             )
         if req.command == "start":
@@ -346,12 +361,14 @@ class FpgaSim:
             return self._reply(False, "stop the run before changing the sweep")
         settings = self.settings.model_copy(update={"sweep": req.sweep})
         try:
-            steps = check_sweep(settings.sim, settings.adc, req.sweep, settings.sweep_budget)
+            steps = check_sweep(
+                settings.sim, settings.adc, req.sweep, settings.sweep_budget, settings.transients
+            )
         except ValueError as exc:
             return self._reply(False, f"sweep refused: {exc}")
         self.sweep_error = None
-        self.job = SweepJob(settings, steps)
-        log.info("sweep accepted: computing %d orbits", steps)
+        self.job = SweepJob(settings, build_work(settings.sim, req.sweep, settings.transients))
+        log.info("sweep accepted: computing %d steps' orbits and transients", steps)
         return self._reply(True)
 
     def poll_job(self) -> None:
@@ -575,9 +592,12 @@ ORBITS = SERVICE + ".orbits"
 
 def main(settings: FpgaSimSettings, transport: TransportConfig, quiet: bool = False) -> int:
     stopper = Stopper()
-    steps = check_sweep(settings.sim, settings.adc, settings.sweep, settings.sweep_budget)
+    check_sweep(
+        settings.sim, settings.adc, settings.sweep, settings.sweep_budget, settings.transients
+    )
+    steps = build_work(settings.sim, settings.sweep, settings.transients)
     done = [0]
-    bar = progress_bars(quiet)("steady orbits", steps)
+    bar = progress_bars(quiet)("orbits and transients", steps)
 
     def progress(n: int) -> None:
         done[0] += n
@@ -595,7 +615,8 @@ def main(settings: FpgaSimSettings, transport: TransportConfig, quiet: bool = Fa
             gauges=lambda: {"orbits_progress": done[0] / max(steps, 1)},
         ):
             try:
-                table = compute_table(settings, quiet=True, progress=progress)
+                # nothing plays yet: both cores integrate the transients
+                table = compute_table(settings, quiet=True, progress=progress, workers=2)
             except ValueError as exc:
                 print(f"fpga_sim: error: the sweep cannot be played: {exc}", file=sys.stderr)
                 return 2

@@ -36,6 +36,7 @@ from scipy.signal import resample
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.pipeline import FPGA_SIM, Stage
+from afm_core.sim import transients as tr
 from afm_core.sim.params import SimParams
 from afm_core.sim.sweep import SweepResult, run_sweep, sweep_count, sweep_omegas
 from afm_core.sim.truth import ModeRule
@@ -109,6 +110,9 @@ class SweepTable:
     result: SweepResult
     orbit_nm: np.ndarray  # float32[S, N]: deflection u at drive phases 2 pi j / N, nm
     rule: ModeRule
+    #: the motion after each frequency step, for one acquisition's dwell (None: every
+    #: step plays its steady orbit from its first sample)
+    transients: tr.SweepTransients | None = None
     #: float32[S, TABLE + 1]: each orbit resampled (band-limited, by FFT) onto TABLE
     #: phases, with its phase-0 point repeated at the end: what the emulator reads
     table_nm: np.ndarray = field(init=False, repr=False)
@@ -146,12 +150,68 @@ def build_table(
     points: int = 1500,
     progress: Callable[[int], None] | None = None,
     rule: ModeRule | None = None,
+    adc: AdcConfig | None = None,
+    workers: int = 1,
 ) -> SweepTable:
-    """Compute the steady orbits of ``plan`` (the slow part of start-up)."""
+    """Compute the steady orbits of ``plan`` (the slow part of start-up) and, given the
+    acquisition ``adc``, the transient after every step for its dwell
+    (:func:`table_transients`). progress is called with 1 after every step's orbit and
+    again after every step's transient: :func:`build_work` steps in all."""
     omegas = plan_omegas(params, plan)
     result = run_sweep(params, omegas, plan.direction, points, progress=progress)
     orbit = (result.u * result.nm_per_unit).astype(np.float32)
-    return SweepTable(result, orbit, rule or ModeRule())
+    table = SweepTable(result, orbit, rule or ModeRule())
+    if adc is not None:
+        table.transients = table_transients(table, adc, plan, progress, workers)
+    return table
+
+
+def build_work(params: SimParams, plan: m.SweepPlan, transients: bool) -> int:
+    """The progress units :func:`build_table` counts: one an orbit, one a transient."""
+    return plan_steps(params, plan) * (2 if transients else 1)
+
+
+def transient_tolerance_nm(adc: AdcConfig) -> float:
+    """How close the motion must stay to its steady orbit to count as settled: half an
+    ADC step, so what the player leaves out is below what the ADC resolves."""
+    return 0.5 * adc.volts_per_lsb * adc.nm_per_volt
+
+
+def dwell_periods(table: SweepTable, adc: AdcConfig, plan: m.SweepPlan) -> np.ndarray:
+    """float64[S]: the drive periods each step of ``table`` dwells under ``adc``."""
+    n = chunks_per_step(adc, plan) * adc.chunk_samples
+    fs, f0 = adc.sample_rate_hz, table.result.f0_hz
+    played = np.array([_played_hz(fs, w * f0) for w in table.result.omega])
+    return n * played / fs
+
+
+def _played_hz(fs: float, f_hz: float) -> float:
+    P, L = cycle(fs / f_hz)
+    return P * fs / L
+
+
+def table_transients(
+    table: SweepTable,
+    adc: AdcConfig,
+    plan: m.SweepPlan,
+    progress: Callable[[int], None] | None = None,
+    workers: int = 1,
+) -> tr.SweepTransients:
+    """Every step's transient as ``adc`` plays ``plan`` (its dwell, its ADC step), on
+    ``workers`` threads."""
+    n = chunks_per_step(adc, plan) * adc.chunk_samples
+    fs, f0 = adc.sample_rate_hz, table.result.f0_hz
+    played = np.array([_played_hz(fs, w * f0) for w in table.result.omega])
+    return tr.compute_transients(
+        table.result,
+        n * played / fs,
+        fs / played,
+        1.0 / (adc.volts_per_lsb * adc.nm_per_volt),
+        transient_tolerance_nm(adc),
+        plan.repeats,
+        progress,
+        workers,
+    )
 
 
 def cycle(samples_per_period: float, max_len: int = MAX_CYCLE) -> tuple[int, int]:
@@ -230,6 +290,33 @@ def _synth(clean, pos, noise, noise_offset, lo, hi, out):
     return pos
 
 
+@nb.njit(cache=True, nogil=True)
+def _synth_ringing(clean, pos, noise, noise_offset, ring, scale, lo, hi, out):
+    """:func:`_synth` with a transient's deviation ``ring`` (int16, times ``scale`` in
+    counts) added, one sample of it to each of ``out``'s first ``len(ring)``; returns the
+    position after them (the rest of ``out`` is :func:`_synth`'s)."""
+    n = min(out.shape[0], ring.shape[0])
+    L = clean.shape[0]
+    shift = np.float32(0.5) - lo
+    base = np.int32(lo)
+    k = np.float32(scale)
+    i = 0
+    while i < n:
+        run = min(n - i, L - pos)
+        c = clean[pos : pos + run]
+        z = noise[noise_offset + i : noise_offset + i + run]
+        e = ring[i : i + run]
+        o = out[i : i + run]
+        for j in range(run):
+            v = min(max(c[j] + z[j] + k * np.float32(e[j]), lo), hi)
+            o[j] = np.int32(v + shift) + base
+        i += run
+        pos += run
+        if pos == L:
+            pos = 0
+    return pos
+
+
 def chunks_per_step(adc: AdcConfig, plan: m.SweepPlan) -> int:
     """Whole chunks a step dwells (OverflowError for a dwell no clock reaches)."""
     return max(1, math.ceil(plan.dwell_s * adc.sample_rate_hz / adc.chunk_samples))
@@ -250,12 +337,19 @@ def step_bytes(points: int, cycle_samples: int) -> int:
     return points * 8 * 8 + (TABLE + 1) * 4 * 2 + points * 4 + cycle_samples * 4
 
 
-def check_sweep(params: SimParams, adc: AdcConfig, plan: m.SweepPlan, budget_bytes: int) -> int:
+def check_sweep(
+    params: SimParams,
+    adc: AdcConfig,
+    plan: m.SweepPlan,
+    budget_bytes: int,
+    transients: bool = False,
+) -> int:
     """Refuse, before any orbit is computed, a sweep this instrument cannot play: the
     ValueError names the field. Frequencies within :data:`DRIVE_RANGE_F0` of f0 and at
     least :data:`MIN_SAMPLES_PER_PERIOD` samples a period, a dwell a clock reaches, and
-    no more steps than ``budget_bytes`` of memory hold (:func:`step_bytes`). Returns
-    the number of steps (both directions)."""
+    no more steps than ``budget_bytes`` of memory hold (:func:`step_bytes`, and with
+    ``transients`` each step's as if it never settled). Returns the number of steps
+    (both directions)."""
     for name in ("start_hz", "stop_hz", "step_hz", "dwell_s"):
         v = getattr(plan, name)
         if not math.isfinite(v) or v <= 0:
@@ -276,14 +370,17 @@ def check_sweep(params: SimParams, adc: AdcConfig, plan: m.SweepPlan, budget_byt
     repeat = 2 if plan.direction == "both" else 1
     need = n * step_bytes(adc.orbit_points, 0)  # n may be 1e12: judge it before any loop
     if need <= budget_bytes:
-        cycles = [cycle(fs / (float(o) * f0))[1] for o in plan_omegas(params, plan)]
+        omegas = plan_omegas(params, plan)
+        cycles = [cycle(fs / (float(o) * f0))[1] for o in omegas]
         need = repeat * sum(step_bytes(adc.orbit_points, c) for c in cycles)
+        if transients and need <= budget_bytes:
+            need += repeat * sum(_ring_bytes(adc, plan, fs / (float(o) * f0)) for o in omegas)
     if need > budget_bytes:
         raise ValueError(
             f"step_hz = {plan.step_hz:.6g}: {float(n):.6g} steps would hold "
             f"{need / 2**20:.6g} MiB, "
-            f"over the {budget_bytes / 2**20:.0f} MiB allowed (a larger step or a "
-            "narrower range)"
+            f"over the {budget_bytes / 2**20:.0f} MiB allowed (a larger step, a "
+            "narrower range or, with transients, a shorter dwell)"
         )
     try:
         chunks_per_step(adc, plan)
@@ -292,6 +389,14 @@ def check_sweep(params: SimParams, adc: AdcConfig, plan: m.SweepPlan, budget_byt
     if chunks_per_step(adc, plan) * n * adc.chunk_samples >= 2**62:
         raise ValueError(f"dwell_s = {plan.dwell_s}: a sweep of more than 2**62 samples")
     return n
+
+
+def _ring_bytes(adc: AdcConfig, plan: m.SweepPlan, samples_per_period: float) -> int:
+    """The most one step's transient holds: its whole dwell (at most the longest
+    transient), two periods more, int16 a sample."""
+    chunk = adc.chunk_samples / samples_per_period  # whole chunks: at most one more
+    dwell = min(plan.dwell_s * adc.sample_rate_hz / samples_per_period + chunk, tr.MAX_PERIODS)
+    return int((dwell + 2) * samples_per_period) * 2
 
 
 #: (key name, message, payload): what fpga_sim publishes for one chunk
@@ -356,9 +461,19 @@ class FpgaEmulator:
         self._signals = [step_signal(tab[st.index], fs / (st.omega * f0)) for st in self._steps]
         # load the compiled kernel now, not on the clock's first chunk (~0.1 s)
         _synth(self._signals[0].counts, 0, self._noise, 0, *self._clip, np.empty(1, np.int16))
+        _synth_ringing(
+            self._signals[0].counts, 0, self._noise, 0, np.zeros(1, np.int16), 1.0,
+            *self._clip, np.empty(1, np.int16),
+        )  # fmt: skip
         self._y_nm = params.y * params.gap_nm
         self._phase = 0.0  # drive phase at the next sample, fraction of a period
         self._at = 0  # position in the current step's buffer
+        self._phase_first = 0.0  # drive phase at the step's first sample
+        self._transients = table.transients
+        if self._transients is not None:
+            want = dwell_periods(table, adc, plan)
+            if not np.allclose(np.rint(want), self._transients.dwell_periods):
+                raise ValueError("the table's transients were computed for another dwell")
         self.sample = 0  # index of the next sample since run start
         self.chunk = 0  # chunks handed over (the raw seq)
         self.repeat = 0
@@ -420,6 +535,8 @@ class FpgaEmulator:
             mode2_active=bool(active[0]),
             mode3_active=bool(active[1]),
             rule=self.table.rule.describe(),
+            transient_samples=self.transient_samples(),
+            settles=(t := self.ringing()) is None or t.settles,
         )
         self._truth_seq += 1
         return truth
@@ -443,6 +560,31 @@ class FpgaEmulator:
                 self.repeat += 1
             self._at = self._signals[self._pos].position_at(self._phase)
             self._phase = self._signals[self._pos].phase_at(self._at)
+            self._phase_first = self._phase
+
+    def ringing(self) -> tr.Transient | None:
+        """The transient of the step being played (None: its steady orbit throughout)."""
+        if self._transients is None:
+            return None
+        t = self._transients.of(self._pos, self.repeat)
+        return t if t is not None and t.periods > 0 else None
+
+    def _ring_offset(self) -> int:
+        """The transient's sample at the step's first: the one nearest its drive phase
+        (the transient counts from a step at phase 0)."""
+        sig = self._signals[self._pos]
+        return round(self._phase_first * sig.L / sig.P)
+
+    def transient_samples(self) -> int:
+        """Samples from the current step's first until its motion settles (all of them
+        when it never does)."""
+        t = self.ringing()
+        n = self._chunks_per_step * self.adc.chunk_samples
+        if t is None:
+            return 0
+        if not t.settles:
+            return n
+        return min(n, max(0, t.samples.size - self._ring_offset()))
 
     def skip(self, chunks: int) -> None:
         """An overrun: ``chunks`` chunks of samples taken and never handed over."""
@@ -485,7 +627,19 @@ class FpgaEmulator:
         )
         buf, views = m.frame(chunk, {"samples": (n,)})
         noise_at = int(self._rng.integers(0, self._noise.shape[0] - n + 1))
-        _synth(sig.counts, self._at, self._noise, noise_at, *self._clip, views["samples"])
+        samples = views["samples"]
+        pos, done = self._at, 0
+        ring = self.ringing()
+        if ring is not None:
+            at = self._ring_offset() + self.sample - self._step_first
+            part = ring.samples[at : at + n]
+            if part.size:
+                pos = _synth_ringing(
+                    sig.counts, pos, self._noise, noise_at, part, ring.scale, *self._clip, samples
+                )
+                done = part.size
+        if done < n:
+            _synth(sig.counts, pos, self._noise, noise_at + done, *self._clip, samples[done:])
         out.append((keys.RAW, chunk, m.seal(buf)))
         self.chunk += 1
         self._lost = 0
