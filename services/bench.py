@@ -229,8 +229,12 @@ def _two_processes(plan, chunk: int, pace: str) -> dict:
         with Session(TransportConfig(connect=[ep], listen=["tcp/127.0.0.1:0"])) as session:
             for name in (keys.PERIODS, keys.RUN_STOP, "status/*"):
                 session.subscribe(keys.key(keys.DEFAULT_INSTRUMENT, name), on)
-            deadline = time.monotonic() + 60
-            while len(seen["status"]) < 2 and time.monotonic() < deadline:
+            deadline = time.monotonic() + 120
+            # both beating: fpga_sim.orbits, its beat while it computes the sweep, is not
+            # fpga_sim, which answers control only once the sweep is built
+            while not {"fpga_sim", "featurizer"} <= set(seen["status"]) and (
+                time.monotonic() < deadline
+            ):
                 time.sleep(0.05)
             t0 = time.perf_counter()
             session.query(

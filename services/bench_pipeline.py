@@ -188,7 +188,9 @@ def bench_pipeline(
             for name in (keys.MODES, keys.RUN_STOP, "status/*"):
                 session.subscribe(keys.key(keys.DEFAULT_INSTRUMENT, name), on)
             deadline = time.monotonic() + 120
-            while len(seen["status"]) < 3 and time.monotonic() < deadline:
+            # every stage beating (fpga_sim.orbits, its beat while it computes the
+            # sweep, is not fpga_sim: that answers control only once the sweep is built)
+            while not set(procs) <= set(seen["status"]) and time.monotonic() < deadline:
                 for name, p in procs.items():
                     if p.poll() is not None:
                         raise RuntimeError(f"{name} exited with {p.returncode} before the run")
