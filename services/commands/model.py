@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from afm_core.config import input_file, output_folder
+from afm_core.config import UserError, input_file, output_folder
 from services._sim_args import progress_bars
 from services.commands import print_json
 
@@ -93,13 +93,17 @@ def _add_eval(sub) -> None:
     """``afm eval``."""
     ev = sub.add_parser(
         "eval",
-        help="score a model's forecasts and mode flags against the baselines on held-out sweeps",
-        description="Forecast skill against persistence and mode-flag F1/AUC of the QRNN probe, "
-        "its best single unit, the harmonic baseline and the peak-to-peak control, on "
-        "(a) held-out frequencies of dataset1, (b) dataset2, (c) another drive amplitude and "
-        "any --sweep file, at several noise levels, from one and from k periods; probes are "
-        "calibrated on training conditions only. Several MODELs (training seeds) give mean "
-        "and spread. Writes eval.json, card.md and figures to --out.",
+        help="score a model's mode flags and forecasts against its controls on held-out "
+        "cantilevers",
+        description="Calibrates one probe set per model on a seeded population of geometries "
+        "(leave-one-geometry-out; the set --update-manifest ships) and scores it, never "
+        "refitted, on a held-out family of geometries (K2, K3 outside the calibration "
+        "ranges), fresh geometries of the calibration ranges, dataset2, dataset1 at "
+        "y = 0.0026 and any --sweep file: F1 with bootstrap CIs of the QRNN probe beside its "
+        "untrained twin, the matched filter (harmonics 6 and 17), a logistic regression on "
+        "harmonics 1-30 and the peak-to-peak control; onset latency and forecast skill "
+        "after steps. Several MODELs (training seeds) give mean and spread. Writes "
+        "eval.json (with its summary), card.md and figures to --out.",
     )
     ev.add_argument("models", nargs="*", metavar="MODEL", help="model.ts (default: shipped)")
     ev.add_argument(
@@ -115,24 +119,36 @@ def _add_eval(sub) -> None:
     ev.add_argument(
         "--noise",
         type=float,
-        nargs="+",
-        default=[0.0, 0.5, 2.0],
-        help="noise levels, percent of a one-gap sine's RMS (default: 0 0.5 2)",
+        default=1.0,
+        help="noise of every score, percent of a one-gap sine's RMS (default: 1)",
     )
-    ev.add_argument("--k", type=int, default=8, help="consecutive periods (default: 8)")
-    ev.add_argument("--seed", type=int, default=0, help="noise seed")
+    ev.add_argument(
+        "--k", type=int, default=1, help="consecutive periods a flag reads (default: 1, as live)"
+    )
+    ev.add_argument("--seed", type=int, default=0, help="noise and untrained-twin seed")
+    ev.add_argument(
+        "--population",
+        type=int,
+        nargs=3,
+        metavar=("CAL", "INFAMILY", "HELDOUT"),
+        help="geometries drawn for calibration, in-family test, held-out family (default: 16 4 8)",
+    )
+    ev.add_argument(
+        "--transient", type=int, default=30, help="periods recorded after each step (default: 30)"
+    )
     ev.add_argument("--no-cache", action="store_true", help="re-simulate the built-in sweeps")
     ev.add_argument(
         "--update-manifest",
         action="store_true",
-        help="write the model card and the default alert sources into each model's manifest",
+        help="write the model card, the calibrated probe set and the default alert sources "
+        "into each model's manifest",
     )
     ev.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     ev.set_defaults(func=_cmd_eval)
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    # the paths first, before torch is imported and hours of simulation begin
+    # the paths first, before torch is imported and minutes of simulation begin
     models = [*args.models, *(args.model or [])]
     for path in models:
         input_file(path, "a model (model.ts with its model.json)", ".ts")
@@ -142,7 +158,24 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from afm_core.model import evaluate as ev
     from afm_core.model.predictor import DEFAULT_MODEL
 
-    cfg = ev.EvalConfig(noise_percent=tuple(args.noise), k_periods=args.k, seed=args.seed)
+    sizes = {}
+    if args.population:
+        if min(args.population) < 2:
+            raise UserError("--population needs at least 2 geometries of each kind")
+        sizes = dict(
+            zip(
+                ("calibration_members", "infamily_members", "heldout_members"),
+                args.population,
+                strict=True,
+            )
+        )
+    cfg = ev.EvalConfig(
+        noise_percent=args.noise,
+        k_periods=args.k,
+        seed=args.seed,
+        transient=args.transient,
+        **sizes,
+    )
     result = ev.run_eval(
         models or [DEFAULT_MODEL],
         args.out,
@@ -153,5 +186,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         log=lambda line: print(line, file=sys.stderr),
         update_manifest=args.update_manifest,
     )
-    print_json({"card": result["card"], "default_sources": result["default_sources"]}, indent=1)
+    print_json(
+        {"summary": result["summary"], "default_sources": result["default_sources"]}, indent=1
+    )
     return 0

@@ -1,41 +1,32 @@
-"""``afm eval``: a model's forecast skill and mode flags on conditions it never saw,
-beside the baselines, calibrated the same way on the same data.
+"""``afm eval``: an evaluation that cannot flatter. A model's mode flags and forecast on
+cantilevers and samples it never saw, with the probes the service ships, beside the
+controls that say whether the network earns its place.
 
-Conditions (each a simulated sweep forward and backward, coarse steps of 0.002 in Omega
-with a fine stretch of 1e-4 steps across the 17:1 internal resonance so that mode 3 has
-enough positive steps):
+- Calibration: one probe set per model, fitted on a seeded population of geometries
+  (:mod:`afm_core.model.population`: K2, K3, the Q's, E*, y and the noise level drawn
+  from ranges), L2 penalty and threshold chosen by leave-one-geometry-out
+  cross-validation (:mod:`~afm_core.model.evaluate.probes`). That set is what
+  ``--update-manifest`` writes and what every score uses: never refitted per condition.
+- Conditions: the held-out family (K2 and K3 outside the calibration ranges), fresh
+  members of the calibration ranges, the paper's dataset2 and dataset1 at y = 0.0026, any
+  ``--sweep`` file; checked disjoint from the calibration (no shared step, no orbit
+  within 1e-4 of a calibration orbit: :mod:`~afm_core.model.evaluate.disjoint`).
+- Sources beside each QRNN one: its untrained twin (same shape, manifest and probe,
+  random weights, seeded), the matched filter (the DFT at harmonics 6 and 17, the
+  ``harmonic`` source), a regularised logistic regression on harmonics 1-30 of u over
+  the same periods, and the peak-to-peak control; every F1 with a 95 % bootstrap
+  interval over sweep steps (:mod:`~afm_core.model.evaluate.scoring`).
+- Dynamics on the held-out family with transients
+  (:mod:`~afm_core.model.evaluate.dynamics`): onset latency after a step that switches
+  a mode on (the same debounce for every source), forecast skill against persistence
+  over the first periods after each step and after jumps.
 
-- (a) ``d1_heldout``: dataset1 at y = 0.0063 at frequencies between the training ones;
-- (b) ``d2``: dataset2 (the paper's other material) at y = 0.0062;
-- (c) ``d1_other_y``: dataset1 at y = 0.0026, an excitation amplitude not trained on;
-- any sweep file written by ``afm sim sweep`` (``--sweep FILE``).
-
-Calibration data (the probes are fitted here, never on an evaluation condition):
-``dataset1``: the training sweeps' conditions (dataset1 at y = 0.0063, 0.0041, 0.0031,
-training frequencies); ``geometries``: those plus a third geometry between the two
-materials (K2 = 38.74, K3 = 297) at y = 0.0063 and 0.0041, so that dataset2 stays a
-geometry the calibration never saw.
-
-Noise: white photodetector noise of 0, 0.5 and 2 % of a one-gap sine's RMS (7.07 nm),
-as it reaches the featurizer's windows (:func:`afm_core.model.data.featurizer_noise`), with
-the probes calibrated at the same noise. From one period (k = 1) and from k consecutive
-periods: the QRNN carries its state across them and averages its features, the harmonic
-baseline averages its complex DFT coefficients (its best use of k periods).
-
-Forecast skill = 1 - NRMSE(model) / NRMSE(persistence), persistence = "the next period
-is a copy of this one", NRMSE = RMSE of u over the peak-to-peak of u, against the
-noise-free next period; one period ahead and rolled three periods ahead, on the
-transient periods after each frequency step and on steady orbits.
-
-The package, a module a job: :mod:`~afm_core.model.evaluate.conditions` (the sweeps,
-simulated and cached), :mod:`~afm_core.model.evaluate.scoring` (flag F1/AUC and forecast
-skill beside the baselines), :mod:`~afm_core.model.evaluate.model_card` (the card's tables
-and markdown), :mod:`~afm_core.model.evaluate.figures` (matplotlib),
-:mod:`~afm_core.model.evaluate.manifest` (what goes into a model's manifest) and
-:mod:`~afm_core.model.evaluate.run` (``afm eval``'s driver). Their public names are
-re-exported here.
+eval.json's ``summary`` holds the headline numbers and whether each target is met
+(:mod:`~afm_core.model.evaluate.model_card`); :mod:`~afm_core.model.evaluate.run` is the
+driver.
 """
 
+from afm_core.model.evaluate.baselines import logistic_features, untrained_twin
 from afm_core.model.evaluate.conditions import (
     CAL_DATASET1,
     CAL_GEOMETRIES,
@@ -50,31 +41,33 @@ from afm_core.model.evaluate.conditions import (
     noisy_runs,
     resample_sweep,
     simulate,
+    simulate_member,
     steady_windows,
     sweeps_for,
+    sweeps_of,
 )
+from afm_core.model.evaluate.disjoint import check as check_disjoint
+from afm_core.model.evaluate.dynamics import forecast_skill, onset_latency, onsets
 from afm_core.model.evaluate.figures import plot_all
 from afm_core.model.evaluate.manifest import calibrate_model, write_cards
 from afm_core.model.evaluate.model_card import (
-    CARD_CASES,
-    CARD_SOURCES,
-    ablation,
-    ablation_markdown,
     better_source,
     card,
     card_document,
     card_markdown,
     default_sources,
+    summary,
+    targets,
 )
-from afm_core.model.evaluate.run import run_eval
+from afm_core.model.evaluate.probes import calibrate_cv, cv_probe, shipped
+from afm_core.model.evaluate.run import calibrate, evaluate, populations, run_eval, simulate_all
 from afm_core.model.evaluate.scoring import (
+    EVAL_SOURCES,
     EvalConfig,
     Labelled,
     aggregate,
-    calibrate_flags,
-    evaluate,
-    flag_results,
-    forecast_skill,
+    features,
+    flag_scores,
     labelled,
     run_cells,
     summary_line,
@@ -84,39 +77,51 @@ __all__ = [
     "CALIBRATIONS",
     "CAL_DATASET1",
     "CAL_GEOMETRIES",
-    "CARD_CASES",
-    "CARD_SOURCES",
     "EVAL_CONDITIONS",
+    "EVAL_SOURCES",
     "GEOMETRY3",
     "NOISE_PERCENT",
     "ONE_GAP_RMS_NM",
     "Condition",
     "EvalConfig",
     "Labelled",
-    "ablation",
-    "ablation_markdown",
     "aggregate",
     "better_source",
     "cache_dir",
-    "calibrate_flags",
+    "calibrate",
+    "calibrate_cv",
     "calibrate_model",
     "card",
     "card_document",
     "card_markdown",
+    "check_disjoint",
+    "cv_probe",
     "default_sources",
     "evaluate",
-    "flag_results",
+    "features",
+    "flag_scores",
     "forecast_skill",
     "labelled",
     "load_sweep",
+    "logistic_features",
     "noisy_runs",
+    "onset_latency",
+    "onsets",
     "plot_all",
+    "populations",
     "resample_sweep",
     "run_cells",
     "run_eval",
+    "shipped",
     "simulate",
+    "simulate_all",
+    "simulate_member",
     "steady_windows",
+    "summary",
     "summary_line",
     "sweeps_for",
+    "sweeps_of",
+    "targets",
+    "untrained_twin",
     "write_cards",
 ]

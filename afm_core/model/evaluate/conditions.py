@@ -1,7 +1,8 @@
-"""The sweeps ``afm eval`` scores a model on and calibrates its probes with: the held-out
-conditions (a)-(c), the calibration conditions, the noise unit, and each sweep's steady
-orbits as the featurizer's windows carry them, simulated once and cached by content, or
-read from a file of ``afm sim sweep`` and resampled to the model's points a period."""
+"""The sweeps ``afm eval`` scores a model on and calibrates its probes with: population
+members (:mod:`afm_core.model.population`) and the paper's conditions, simulated once
+and cached by content (``~/.cache/modewatch``), or read from a file of ``afm sim sweep``
+and resampled to the model's points a period; the noise unit; each sweep's steady orbits
+as the featurizer's windows carry them."""
 
 from __future__ import annotations
 
@@ -16,11 +17,12 @@ import numpy as np
 
 from afm_core.config import UserError, input_file
 from afm_core.model.data import channels, featurizer_noise
+from afm_core.model.population import Member
 from afm_core.sim.params import SimParams, preset
 from afm_core.sim.sweep import SweepResult, run_sweep, sweep_omegas
 
 ONE_GAP_RMS_NM = 7.07  # RMS of a sine of one gap (10 nm) amplitude: the noise unit
-NOISE_PERCENT = (0.0, 0.5, 2.0)
+NOISE_PERCENT = 1.0  # the noise of the headline numbers
 GEOMETRY3 = {"K": (1.0, 38.739, 297.0)}  # between dataset1 and dataset2
 
 
@@ -56,18 +58,19 @@ class Condition:
         return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
+#: the paper's conditions, scored beside the population (with the shipped probes):
+#: dataset2 is a member of the held-out family; dataset1 at y = 0.0026 lies inside the
+#: calibration geometries at a drive amplitude below the calibration range. The old
+#: "(a) dataset1 held-out frequencies" is gone: its grid was the calibration grid shifted
+#: by 5e-4 (72 of 184 steps were calibration steps), so it was not held out.
 EVAL_CONDITIONS = (
     Condition(
-        "d1_heldout",
-        "(a) dataset1 y=0.0063, held-out frequencies",
-        "dataset1",
-        0.0063,
-        offset=0.001,
-        fine_step=2e-4,
+        "d2", "dataset2 y=0.0062 (other material; in the held-out family)", "dataset2", 0.0062
     ),
-    Condition("d2", "(b) dataset2 y=0.0062 (other material)", "dataset2", 0.0062),
-    Condition("d1_other_y", "(c) dataset1 y=0.0026 (other drive amplitude)", "dataset1", 0.0026),
+    Condition("d1_other_y", "dataset1 y=0.0026 (other drive amplitude)", "dataset1", 0.0026),
 )
+#: the calibration of the first versions (dataset1 at the training conditions, and a third
+#: geometry), kept for comparison; the shipped probes are calibrated on the population
 CAL_DATASET1 = tuple(
     Condition(
         f"cal_d1_y{y:g}", f"dataset1 y={y:g}, training frequencies", "dataset1", y, fine_step=2e-4
@@ -86,6 +89,44 @@ CAL_GEOMETRIES = CAL_DATASET1 + tuple(
     for y in (0.0063, 0.0041)
 )
 CALIBRATIONS = {"dataset1": CAL_DATASET1, "geometries": CAL_GEOMETRIES}
+
+
+def member_key(m: Member, points: int, transient: int) -> str:
+    """A population member's cache key: its parameters, grid, points and transients."""
+    text = json.dumps(
+        [m.params.model_dump(mode="json"), np.round(m.omegas, 9).tolist(), points, transient],
+        sort_keys=True,
+    )
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+def simulate_member(
+    m: Member,
+    points: int,
+    transient: int = 0,
+    cache: Path | None = None,
+    progress: Callable[[str, int], Callable[[int], None] | None] = lambda label, n: None,
+) -> SweepResult:
+    """A population member's sweep (forward then backward), cached by content."""
+    path = cache / f"{m.name}-{member_key(m, points, transient)}.npz" if cache else None
+    if path is not None and path.exists():
+        return SweepResult.load(path)
+    r = run_sweep(
+        m.params,
+        m.omegas,
+        "both",
+        points,
+        progress=progress(m.name, 2 * m.omegas.size),
+        transient_periods=transient,
+    )
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        r.save(path)
+    return r
+
+
+def sweeps_of(members, points: int, transient: int, cache: Path | None, progress) -> dict:
+    return {m.name: simulate_member(m, points, transient, cache, progress) for m in members}
 
 
 def simulate(

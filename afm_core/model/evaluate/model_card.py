@@ -1,146 +1,161 @@
-"""The model card, from the aggregated scores: the flag table (per case, condition and mode
-every source's F1, and whether the QRNN probe reached the harmonic baseline), each mode's
-default alert source, the ablation of the levers, and card.md, their markdown. (Not
-``card.py``: the package re-exports the function :func:`card`, which would shadow it.)"""
+"""The model card, from the scores: the ``summary`` block of eval.json (the held-out
+family at one noise level with the shipped probes, the dynamics, the disjointness check)
+with its targets met or not, each mode's default alert source, and card.md, their
+markdown. (Not ``card.py``: the package re-exports the function :func:`card`.)"""
 
 from __future__ import annotations
 
-import numpy as np
+import math
 
-CARD_CASES = (("one period, 0.5 % noise", 0.5, 1), ("k periods, 2 % noise", 2.0, None))
-CARD_SOURCES = ("qrnn", "qrnn_mean", "qrnn_unit", "harmonic", "ptp")
-
-
-def card(agg: dict, k: int, calibration: str = "geometries") -> dict:
-    """The model card's flag table and its targets, from aggregated results: per case,
-    condition and mode, the F1 (mean, spread) of every source, and whether the QRNN
-    probe reached the best harmonic baseline and beat the peak-to-peak control."""
-    rows = []
-    for label, pct, kk in CARD_CASES:
-        kk = kk or k
-        tag = f"noise{pct:g}_k{kk}_cal-{calibration}"
-        if tag not in agg["flags"]:
-            continue
-        for cond, modes in agg["flags"][tag].items():
-            for mode, srcs in modes.items():
-                row = {
-                    "case": label,
-                    "tag": tag,
-                    "condition": cond,
-                    "mode": int(mode),
-                    "positives": srcs["qrnn"]["positives"]["mean"],
-                    "f1_all_positive": srcs["qrnn"]["f1_all_positive"]["mean"],
-                }
-                for s in CARD_SOURCES:
-                    row[f"{s}_f1"] = srcs[s]["f1"]["mean"]
-                    row[f"{s}_f1_std"] = srcs[s]["f1"]["std"]
-                    row[f"{s}_auc"] = srcs[s]["auc"]["mean"]
-                row["qrnn_at_or_above_harmonic"] = bool(row["qrnn_f1"] >= row["harmonic_f1"])
-                row["qrnn_above_ptp"] = bool(row["qrnn_f1"] > row["ptp_f1"])
-                rows.append(row)
-    return {"calibration": calibration, "rows": rows}
-
-
-def default_sources(agg: dict, calibration: str = "geometries", tag: str = "noise0.5_k1") -> dict:
-    """Per mode the source (qrnn or harmonic) with the higher mean held-out F1 over the
-    conditions the calibration never saw ((b) and (c)), one period at 0.5 % noise."""
-    flags = agg["flags"][f"{tag}_cal-{calibration}"]
-    unseen = [c for c in flags if c != "d1_heldout"] or list(flags)
-    out = {}
-    for mode in ("2", "3"):
-        f1s = {
-            s: float(np.nanmean([flags[c][mode][s]["f1"]["mean"] for c in unseen]))
-            for s in ("qrnn", "harmonic")
-        }
-        out[mode] = better_source(f1s)
-    return out
+CARD_SOURCES = ("qrnn", "untrained", "harmonic", "logistic", "qrnn_mean", "qrnn_unit", "ptp")
+SUMMARY_SOURCES = ("qrnn", "untrained", "harmonic", "logistic")
+#: the shippable sources an alert may come from (the live node computes them)
+ALERT_SOURCES = ("qrnn", "harmonic")
 
 
 def better_source(f1s: dict[str, float]) -> str:
-    """The source with the higher held-out F1; the QRNN's on a tie."""
-    return max(f1s, key=lambda s: (f1s[s], s == "qrnn"))
+    """The source with the higher held-out F1; the matched filter on a tie (the network
+    has to win to be trusted)."""
+    return max(f1s, key=lambda s: (f1s[s], s == "harmonic"))
 
 
-def ablation(agg: dict, k: int) -> list[dict]:
-    """Each lever's held-out F1 and AUC (mean over (b) and (c), the conditions no
-    calibration saw) at 0.5 % and 2 % noise: the flag feature, the calibration data, and
-    one period against k."""
-    rows = []
-
-    def mean_over(tag: str, src: str, mode: str, what: str) -> float:
-        flags = agg["flags"].get(tag)
-        if flags is None:
-            return float("nan")
-        unseen = [c for c in flags if c != "d1_heldout"]
-        return float(np.nanmean([flags[c][mode][src][what]["mean"] for c in unseen]))
-
-    levers = [
-        ("feature", f"cal-geometries k1 source={s}", "k1", "geometries", s) for s in CARD_SOURCES
-    ]
-    levers += [
-        ("calibration", f"cal-{c} k1 source=qrnn", "k1", c, "qrnn")
-        for c in ("dataset1", "geometries")
-    ]
-    levers += [
-        ("periods", f"cal-geometries k{kk} source={s}", f"k{kk}", "geometries", s)
-        for kk in sorted({1, k})
-        for s in ("qrnn", "harmonic")
-    ]
-    for lever, setting, kk, cal, src in levers:
-        row = {"lever": lever, "setting": setting}
-        for pct in (0.5, 2.0):
-            tag = f"noise{pct:g}_{kk}_cal-{cal}"
-            for mode in ("2", "3"):
-                row[f"f1_m{mode}_noise{pct:g}"] = mean_over(tag, src, mode, "f1")
-                row[f"auc_m{mode}_noise{pct:g}"] = mean_over(tag, src, mode, "auc")
-        rows.append(row)
-    return rows
+def default_sources(flags: dict, condition: str = "heldout") -> dict:
+    """Per mode the alert source (qrnn or harmonic) with the higher F1 on ``condition``."""
+    return {
+        mode: better_source({s: flags[condition][mode][s]["f1"] for s in ALERT_SOURCES})
+        for mode in ("2", "3")
+    }
 
 
-def ablation_markdown(rows: list[dict]) -> str:
+def _num(x):
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else x
+
+
+def summary(result: dict, heldout: str) -> dict:
+    """eval.json's ``summary``: the held-out family with the shipped probes."""
+    flags = result["flags"]["heldout"]
+    out: dict = {"heldout": heldout, "noise_percent": result["noise_percent"]}
+    for mode in ("2", "3"):
+        block = {}
+        for s in SUMMARY_SOURCES:
+            block[f"{s}_f1"] = _num(flags[mode][s]["f1"])
+            block[f"{s}_f1_ci"] = flags[mode][s]["f1_ci"]
+            block[f"{s}_auc"] = _num(flags[mode][s]["auc"])
+        block["positives"] = flags[mode]["qrnn"]["positives"]
+        block["steps"] = flags[mode]["qrnn"]["n"]
+        block["qrnn_minus"] = flags[mode].get("qrnn_minus", {})
+        out[f"mode{mode}"] = block
+    fc = result["dynamics"]["forecast"]
+    out["forecast_skill_transient"] = fc.get("after_steps", {}).get("skill")
+    out["forecast_skill_jumps"] = fc.get("after_jumps", {}).get("skill")
+    lat = result["dynamics"]["onset_latency"].get("pooled", {})
+    out["onset_latency_periods"] = {s: lat.get(s, {}).get("median") for s in SUMMARY_SOURCES}
+    out["onset_events"] = result["dynamics"]["onset_latency"].get("events", 0)
+    d = result["disjoint"]
+    # no shared step, and no scored orbit within the tolerance of a calibration orbit
+    out["grids_disjoint"] = bool(d.get("scored_disjoint", d["disjoint"]))
+    out["orbits_left_out_near_calibration"] = d.get("excluded_from_flag_scores", 0)
+    out["targets"] = targets(out)
+    return out
+
+
+def targets(s: dict) -> dict:
+    """Each target of issue 12, met or not, with the numbers."""
+
+    def f(v):
+        return float("nan") if v is None else v
+
+    m2, m3 = s["mode2"], s["mode3"]
+    lat = s["onset_latency_periods"]
+    lq, lh = (math.inf if lat[k] is None else lat[k] for k in ("qrnn", "harmonic"))
+    skill = s["forecast_skill_transient"]
+    rows = {
+        "mode3_qrnn_beats_untrained_by_0.05": (
+            f(m3["qrnn_f1"]) >= f(m3["untrained_f1"]) + 0.05,
+            f"{m3['qrnn_f1']} vs {m3['untrained_f1']} + 0.05",
+        ),
+        "mode2_qrnn_within_0.02_of_harmonic": (
+            f(m2["qrnn_f1"]) >= f(m2["harmonic_f1"]) - 0.02,
+            f"{m2['qrnn_f1']} vs {m2['harmonic_f1']} - 0.02",
+        ),
+        "mode3_qrnn_within_0.02_of_harmonic": (
+            f(m3["qrnn_f1"]) >= f(m3["harmonic_f1"]) - 0.02,
+            f"{m3['qrnn_f1']} vs {m3['harmonic_f1']} - 0.02",
+        ),
+        "forecast_skill_transient_above_0.3": (
+            skill is not None and skill > 0.3,
+            f"{skill}",
+        ),
+        "qrnn_onset_latency_at_most_harmonic": (
+            lq <= lh and math.isfinite(lq),
+            f"{lat['qrnn']} vs {lat['harmonic']} periods",
+        ),
+    }
+    return {k: {"met": bool(v[0]), "measured": v[1]} for k, v in rows.items()}
+
+
+def _ci(d: dict) -> str:
+    lo, hi = d["f1_ci"]
+    return f"{d['f1']:.2f} [{lo:.2f}, {hi:.2f}] ({d['auc']:.2f})"
+
+
+def card_markdown(flags: dict, descriptions: dict[str, str]) -> str:
+    """Per condition and mode every source's F1 [95 % CI] (AUC)."""
+    head = " | ".join(CARD_SOURCES)
     lines = [
-        "| lever | setting | mode 2 F1 (AUC), 0.5 % | mode 3 F1 (AUC), 0.5 % "
-        "| mode 2 F1 (AUC), 2 % | mode 3 F1 (AUC), 2 % |",
-        "|---|---|---|---|---|---|",
+        f"| condition | mode | positives / steps | {head} |",
+        "|---|---|---|" + "---|" * len(CARD_SOURCES),
     ]
-    for r in rows:
-        cells = [
-            f"{r[f'f1_m{m}_noise{p}']:.2f} ({r[f'auc_m{m}_noise{p}']:.2f})"
-            for p in ("0.5", "2")
-            for m in ("2", "3")
-        ]
-        lines.append(f"| {r['lever']} | {r['setting']} | " + " | ".join(cells) + " |")
+    for cond, modes in flags.items():
+        for mode, srcs in modes.items():
+            q = srcs["qrnn"]
+            cells = " | ".join(_ci(srcs[s]) if s in srcs else "-" for s in CARD_SOURCES)
+            where = descriptions.get(cond, cond)
+            lines.append(f"| {where} | {mode} | {q['positives']} / {q['n']} | {cells} |")
     return "\n".join(lines)
 
 
-def card_markdown(c: dict) -> str:
-    lines = [
-        "| case | condition | mode | positives | all-positive F1 | QRNN probe F1 (AUC) "
-        "| mean-abs-c probe F1 | best unit F1 | harmonic F1 (AUC) | peak-to-peak F1 "
-        "| QRNN >= harmonic |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in c["rows"]:
-        lines.append(
-            f"| {r['case']} | {r['condition']} | {r['mode']} | {r['positives']:.0f} "
-            f"| {r['f1_all_positive']:.2f} "
-            f"| {r['qrnn_f1']:.2f} ± {r['qrnn_f1_std']:.2f} ({r['qrnn_auc']:.2f}) "
-            f"| {r['qrnn_mean_f1']:.2f} | {r['qrnn_unit_f1']:.2f} "
-            f"| {r['harmonic_f1']:.2f} ± {r['harmonic_f1_std']:.2f} ({r['harmonic_auc']:.2f}) "
-            f"| {r['ptp_f1']:.2f} | {'yes' if r['qrnn_at_or_above_harmonic'] else 'no'} |"
-        )
-    return "\n".join(lines)
+def card(result: dict) -> dict:
+    """The card the manifest carries: the summary, the tables' numbers and the rule."""
+    return {
+        "rule": result["rule"],
+        "summary": result["summary"],
+        "flags": result["flags"],
+        "calibration": result["calibration"],
+        "default_sources": result["default_sources"],
+    }
 
 
 def card_document(result: dict) -> str:
-    """card.md: the flag tables of both calibrations and the ablation of ``result``
-    (:func:`afm_core.model.evaluate.run.run_eval`'s)."""
-    return (
-        "Calibration on several geometries, scored on conditions it never saw:\n\n"
-        + card_markdown(result["card"])
-        + "\n\nCalibration on dataset1 alone:\n\n"
-        + card_markdown(result["card_dataset1_calibration"])
-        + "\n\nAblation (mean over (b) and (c)):\n\n"
-        + ablation_markdown(result["ablation"])
-        + "\n"
-    )
+    """card.md: the summary and its targets, every condition's flag table, the dynamics."""
+    s = result["summary"]
+    lines = [
+        f"Rule: {result['rule']}",
+        "",
+        f"Calibration: {result['calibration']['population']} "
+        f"({result['calibration']['windows']} windows, leave-one-geometry-out); "
+        f"k = {result['k_periods']}; scores at {result['noise_percent']:g} % noise with the "
+        "shipped probes (one set, never refitted per condition).",
+        "",
+        f"Held-out family: {s['heldout']}",
+        "",
+        "Targets:",
+        "",
+    ]
+    for k, v in s["targets"].items():
+        lines.append(f"- {k}: {'met' if v['met'] else 'NOT met'} ({v['measured']})")
+    lines += [
+        "",
+        "Mode flags, F1 [95 % bootstrap CI over steps] (AUC):",
+        "",
+        card_markdown(result["flags"], result["conditions"]),
+        "",
+        f"Forecast skill (1 - MSE/MSE persistence, first periods after steps): "
+        f"{s['forecast_skill_transient']}; after jumps: {s['forecast_skill_jumps']}",
+        "",
+        f"Onset latency (median periods, {s['onset_events']} onsets): {s['onset_latency_periods']}",
+        "",
+        f"Calibration and evaluation disjoint: {s['grids_disjoint']}",
+        "",
+    ]
+    return "\n".join(lines)

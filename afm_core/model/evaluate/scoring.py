@@ -1,30 +1,27 @@
-"""The scores: mode-flag F1/AUC of the QRNN probe and the baselines (harmonic, peak-to-peak,
-all-positive), their probes fitted on calibration sweeps at the same noise and k, and
-forecast skill against persistence, for one model on every condition; then the mean and
+"""The scores: every source's features on a set of sweeps (the QRNN's, its untrained
+twin's, the matched filter's, the logistic baseline's, the peak-to-peak control's), mode
+flag F1 and AUC with a bootstrap confidence interval over sweep steps, and the mean and
 spread of every number over several models (training seeds)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from afm_core.model import flags as fl
-from afm_core.model.data import channels, featurizer_noise
-from afm_core.model.evaluate.conditions import (
-    NOISE_PERCENT,
-    ONE_GAP_RMS_NM,
-    noisy_runs,
-    steady_windows,
-)
+from afm_core.model.evaluate.baselines import logistic_features
+from afm_core.model.evaluate.conditions import NOISE_PERCENT, noisy_runs, steady_windows
 from afm_core.model.predictor import Predictor
 from afm_core.sim.sweep import SweepResult
-from afm_core.sim.truth import ModeRule
+
+#: every source scored: the shipped ones (flags.SOURCES) and the two controls
+EVAL_SOURCES = (*fl.SOURCES, "untrained", "logistic")
+BOOTSTRAP = 1000
 
 
 def run_cells(pred: Predictor, runs: np.ndarray, batch: int = 256) -> np.ndarray:
-    """Last-layer cells (S, k, N, m) of k consecutive windows, state carried along a run."""
+    """Every layer's cells (R, k, N, L m) of k consecutive windows, state carried along a run."""
     out = []
     for i in range(0, runs.shape[0], batch):
         part = runs[i : i + batch]
@@ -38,176 +35,149 @@ def run_cells(pred: Predictor, runs: np.ndarray, batch: int = 256) -> np.ndarray
     return np.concatenate(out)
 
 
+def features(pred: Predictor, twin: Predictor | None, runs: np.ndarray) -> dict[str, np.ndarray]:
+    """Features of every source for runs (R, k, N, 2): flags.run_features of the model,
+    ``untrained`` (the twin's ``qrnn`` features) and ``logistic`` (harmonics 1-30 of u)."""
+    out = fl.run_features(runs, run_cells(pred, runs))
+    if twin is not None:
+        out["untrained"] = fl.run_features(runs, run_cells(twin, runs))["qrnn"]
+    out["logistic"] = logistic_features(runs)
+    return out
+
+
 @dataclass
 class Labelled:
-    """Features of every source for a set of runs, with the truth."""
+    """Features of every source for a set of runs, with the truth and where each run is
+    from (its sweep, as a group index, and its step)."""
 
     features: dict[str, np.ndarray]
     active: np.ndarray  # bool (R, 2)
+    group: np.ndarray  # int (R,)
     omega: np.ndarray
-    direction: np.ndarray
     ratio: np.ndarray  # (R, 2)
+    names: list[str] = field(default_factory=list)
 
-    @staticmethod
-    def concat(parts: list[Labelled]) -> Labelled:
-        return Labelled(
-            {s: np.concatenate([p.features[s] for p in parts]) for s in parts[0].features},
-            np.concatenate([p.active for p in parts]),
-            np.concatenate([p.omega for p in parts]),
-            np.concatenate([p.direction for p in parts]),
-            np.concatenate([p.ratio for p in parts]),
-        )
+    def __len__(self) -> int:
+        return int(self.active.shape[0])
 
 
 def labelled(
     pred: Predictor,
-    r: SweepResult,
+    twin: Predictor | None,
+    sweeps: dict[str, SweepResult],
     k: int,
-    noise_nm: float,
-    rule: ModeRule,
+    noise_percent: dict[str, float] | float,
+    rule,
     rng: np.random.Generator,
 ) -> Labelled:
-    runs = noisy_runs(steady_windows(r), k, noise_nm, rng)
-    feats = fl.run_features(runs, run_cells(pred, runs))
-    ratio = np.stack([r.ratio(2), r.ratio(3)], axis=1)
-    return Labelled(feats, rule.active_steps(r), r.omega, r.direction, ratio)
+    """Every steady orbit of ``sweeps`` as k noisy periods, featurised; the noise per
+    sweep (percent of :data:`ONE_GAP_RMS_NM`) or one for all."""
+    from afm_core.model.evaluate.conditions import ONE_GAP_RMS_NM
+
+    parts, active, group, omega, ratio = [], [], [], [], []
+    for g, (name, r) in enumerate(sweeps.items()):
+        pct = noise_percent if isinstance(noise_percent, float) else noise_percent[name]
+        runs = noisy_runs(steady_windows(r), k, pct / 100 * ONE_GAP_RMS_NM, rng)
+        parts.append(features(pred, twin, runs))
+        active.append(rule.active_steps(r))
+        group.append(np.full(r.n_steps, g))
+        omega.append(r.omega)
+        ratio.append(np.stack([r.ratio(2), r.ratio(3)], axis=1))
+    return Labelled(
+        {s: np.concatenate([p[s] for p in parts]) for s in parts[0]},
+        np.concatenate(active),
+        np.concatenate(group),
+        np.concatenate(omega),
+        np.concatenate(ratio),
+        list(sweeps),
+    )
 
 
-def forecast_skill(
-    pred: Predictor, r: SweepResult, noise_nm: float, rng: np.random.Generator, ahead: int
-) -> dict[str, float]:
-    """NRMSE of the model's rolled forecast ``ahead`` periods after every transient period
-    (and every steady orbit) and of persistence, against the noise-free future."""
-    p = r.params
-    steady = steady_windows(r)  # (S, N, 2)
-    K = r.transient_q.shape[1]
-    trans = channels(r.transient_q, r.transient_qdot, p.gap_nm, p.omega0_rad_s)  # (S, K, N, 2)
-    seq = np.concatenate([trans, np.repeat(steady[:, None], ahead + 1, axis=1)], axis=1)
+def _f1_counts(flag: np.ndarray, label: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """F1 of every bootstrap resample idx (B, R) at once."""
+    f, y = flag[idx], label[idx]
+    tp = (f & y).sum(axis=1)
+    denom = f.sum(axis=1) + y.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(denom > 0, 2 * tp / np.maximum(denom, 1), np.nan)
+
+
+def flag_scores(
+    fset: fl.FlagSet,
+    lab: Labelled,
+    rng: np.random.Generator,
+    n_boot: int = BOOTSTRAP,
+    sources: tuple[str, ...] | None = None,
+) -> dict:
+    """Per mode and source: F1, its 95 % bootstrap interval (sweep steps resampled with
+    replacement, the same resamples for every source), AUC and the counts; and per mode
+    the bootstrap interval of the QRNN's F1 minus each control's (paired)."""
+    probs = fset.probabilities(lab.features)
+    flags = fset.flags(probs)
+    idx = rng.integers(0, len(lab), size=(n_boot, len(lab)))
     out = {}
-    # every other transient period: the same statistics at half the cost
-    for name, starts in (("transient", range(0, K, 2)), ("steady", [K])):
-        x = np.concatenate([seq[:, s] for s in starts])
-        future = np.concatenate(
-            [seq[:, s + 1 : s + 1 + ahead].reshape(seq.shape[0], -1, 2) for s in starts]
-        )
-        xn = x + featurizer_noise(x.shape[:-1], noise_nm, rng) if noise_nm else x
-        model = np.concatenate(
-            [pred.next_period(xn[i : i + 512], ahead) for i in range(0, len(xn), 512)]
-        )
-        persist = np.tile(xn, (1, ahead, 1))
-        ptp = np.ptp(x[..., 0], axis=1).mean()
-        m_err = float(np.sqrt(np.mean((model[..., 0] - future[..., 0]) ** 2)) / ptp)
-        p_err = float(np.sqrt(np.mean((persist[..., 0] - future[..., 0]) ** 2)) / ptp)
-        out[f"{name}_nrmse"] = m_err
-        out[f"{name}_persistence_nrmse"] = p_err
-        out[f"{name}_skill"] = 1 - m_err / p_err if p_err > 0 else float("nan")
+    for i, mode in enumerate(fl.MODES):
+        label = lab.active[:, i]
+        per, boots = {}, {}
+        for src in sources or probs[mode]:
+            if src not in probs[mode]:
+                continue
+            s = fl.scores(probs[mode][src], flags[mode][src], label)
+            b = _f1_counts(flags[mode][src], label, idx)
+            boots[src] = b
+            lo, hi = np.nanpercentile(b, [2.5, 97.5]) if np.isfinite(b).any() else (np.nan,) * 2
+            per[src] = {**s, "f1_ci": [float(lo), float(hi)]}
+        if "qrnn" in boots:
+            per["qrnn_minus"] = {}
+            for other in ("untrained", "harmonic", "logistic"):
+                if other in boots:
+                    d = boots["qrnn"] - boots[other]
+                    lo, hi = np.nanpercentile(d, [2.5, 97.5])
+                    per["qrnn_minus"][other] = {
+                        "diff": per["qrnn"]["f1"] - per[other]["f1"],
+                        "ci": [float(lo), float(hi)],
+                    }
+        out[str(mode)] = per
     return out
 
 
 @dataclass
 class EvalConfig:
-    noise_percent: tuple[float, ...] = NOISE_PERCENT
-    k_periods: int = 8
-    rule: ModeRule = field(default_factory=ModeRule)
+    """What ``afm eval`` measures: the noise of every score (percent), k periods a flag
+    reads (1: the live node reads one window), the truth rule (any object with
+    ``active_steps(r)`` and ``describe()``), seeds, the population's sizes and the
+    transient periods recorded after each step."""
+
+    noise_percent: float = NOISE_PERCENT
+    k_periods: int = 1
+    rule: object = None
     seed: int = 0
-    transient: int = 8
+    population_seed: int = 0
+    calibration_members: int = 16
+    infamily_members: int = 4
+    heldout_members: int = 8
+    transient: int = 30
+    steady_after: int = 10
+    forecast_periods: int = 5
+    n_boot: int = BOOTSTRAP
 
+    def __post_init__(self) -> None:
+        if self.rule is None:
+            from afm_core.sim.truth import ModeRule
 
-def flag_results(cal: fl.FlagSet, test: Labelled) -> dict:
-    probs = cal.probabilities(test.features)
-    flags = cal.flags(probs)
-    return {
-        str(mode): {
-            src: fl.scores(probs[mode][src], flags[mode][src], test.active[:, i])
-            for src in probs[mode]
-        }
-        for i, mode in enumerate(fl.MODES)
-    }
-
-
-def calibrate_flags(
-    pred: Predictor,
-    sweeps: list[SweepResult],
-    noise_nm: float,
-    k: int,
-    rule: ModeRule,
-    name: str,
-    rng: np.random.Generator,
-) -> fl.FlagSet:
-    """Probes for every source fitted on ``sweeps`` at the given noise and k."""
-    cal = Labelled.concat([labelled(pred, r, k, noise_nm, rule, rng) for r in sweeps])
-    return fl.calibrate(
-        cal.features, cal.active, rule.describe(), k_periods=k, calibration_data=name
-    )
-
-
-def evaluate(
-    pred: Predictor,
-    cfg: EvalConfig,
-    conditions: dict[str, SweepResult],
-    calibration_sweeps: dict[str, dict[str, SweepResult]],
-    log: Callable[[str], None] = print,
-    progress: Callable[[str, int], Callable[[int], None] | None] = lambda label, n: None,
-    keep: dict[str, fl.FlagSet] | None = None,
-) -> dict:
-    """Flags (every calibration x noise x k) and forecast skill on every condition.
-
-    calibration_sweeps: calibration name -> {sweep name: sweep}; a sweep shared by two
-    calibrations is featurised once per noise and k. keep: filled with the fitted flag
-    sets by tag (``noise0.5_k1_cal-geometries``), for the figures and the manifest.
-    """
-    rng = np.random.default_rng(cfg.seed)
-    rule = cfg.rule
-    result: dict = {"rule": rule.describe(), "flags": {}, "forecast": {}, "calibrations": {}}
-    ks = sorted({1, cfg.k_periods})
-    cal_names = sorted({n for sweeps in calibration_sweeps.values() for n in sweeps})
-    all_cal = {n: r for sweeps in calibration_sweeps.values() for n, r in sweeps.items()}
-    bar = progress("eval", len(cfg.noise_percent) * (len(ks) + 1))
-    for pct in cfg.noise_percent:
-        noise_nm = pct / 100 * ONE_GAP_RMS_NM
-        for k in ks:
-            tests = {n: labelled(pred, r, k, noise_nm, rule, rng) for n, r in conditions.items()}
-            cal_feats = {n: labelled(pred, all_cal[n], k, noise_nm, rule, rng) for n in cal_names}
-            for cal_name, sweeps in calibration_sweeps.items():
-                cal = Labelled.concat([cal_feats[n] for n in sweeps])
-                fset = fl.calibrate(
-                    cal.features,
-                    cal.active,
-                    rule.describe(),
-                    k_periods=k,
-                    calibration_data=cal_name,
-                )
-                tag = f"noise{pct:g}_k{k}_cal-{cal_name}"
-                if keep is not None:
-                    keep[tag] = fset
-                result["flags"][tag] = {n: flag_results(fset, t) for n, t in tests.items()}
-                result["calibrations"][tag] = {
-                    "sweeps": list(sweeps),
-                    "positives": [int(x) for x in cal.active.sum(axis=0)],
-                    "n": len(cal.active),
-                }
-                log(f"flags {tag}: " + summary_line(result["flags"][tag]))
-            if bar:
-                bar(1)
-        for n, r in conditions.items():
-            if r.transient_q.shape[1] == 0:
-                continue
-            result["forecast"][f"noise{pct:g}_{n}"] = {
-                f"{a}_ahead": forecast_skill(pred, r, noise_nm, rng, a) for a in (1, 3)
-            }
-        if bar:
-            bar(1)
-    return result
+            self.rule = ModeRule()
 
 
 def summary_line(per_condition: dict) -> str:
     parts = []
     for n, modes in per_condition.items():
         for mode, srcs in modes.items():
-            q, h = srcs["qrnn"], srcs["harmonic"]
-            parts.append(
-                f"{n} m{mode} qrnn {q['f1']:.2f}/{q['auc']:.2f} harm {h['f1']:.2f}/{h['auc']:.2f}"
-            )
+            cells = [
+                f"{s} {srcs[s]['f1']:.2f}"
+                for s in ("qrnn", "untrained", "harmonic", "logistic")
+                if s in srcs
+            ]
+            parts.append(f"{n} m{mode}: " + ", ".join(cells))
     return "; ".join(parts)
 
 
