@@ -222,6 +222,12 @@ class Truth(Message):
     mode2_active: Annotated[bool, _f("Mode 2 active under the rule")]
     mode3_active: Annotated[bool, _f("Mode 3 active under the rule")]
     rule: Annotated[str, _f("The mode-activity rule used")]
+    score_q2: Annotated[
+        float, _f("The rule's score of mode 2 at this step, what its threshold cuts")
+    ] = 0.0
+    score_q3: Annotated[
+        float, _f("The rule's score of mode 3 at this step, what its threshold cuts")
+    ] = 0.0
     transient_samples: Annotated[
         int,
         _f(

@@ -71,7 +71,10 @@ def compare_live(analysed: Flags, live: Flags, alerts: list, live_alerts: list) 
 
 
 def truth_scores(a: Analysis) -> dict | None:
-    """F1/AUC of every source against the truth step each window's start sample lies in."""
+    """F1/AUC of every source against the truth step each window's start sample lies in;
+    again over the settled windows alone (a window that starts within the step's
+    ``transient_samples`` rings from the previous orbit, which the step's truth, of its
+    steady orbit, does not describe yet)."""
     if not a.truth:
         return None
     by_run: dict[str, list[m.Truth]] = defaultdict(list)
@@ -80,6 +83,7 @@ def truth_scores(a: Analysis) -> dict | None:
     starts = {r: np.array([t.first_sample for t in ts]) for r, ts in by_run.items()}
     label = {2: [], 3: []}
     rows = []
+    settled: list[bool] = []
     f = a.flags
     for i, (r, p) in enumerate(zip(f.run_id, f.period_index, strict=True)):
         s = a.start_sample.get((r, p))
@@ -92,15 +96,26 @@ def truth_scores(a: Analysis) -> dict | None:
         if s >= t.first_sample + t.n_samples:
             continue
         rows.append(i)
+        settled.append(s >= t.first_sample + t.transient_samples)
         label[2].append(t.mode2_active)
         label[3].append(t.mode3_active)
-    out: dict[str, Any] = {"windows_labelled": len(rows), "rule": a.truth[0].rule}
-    for mode in fl.MODES:
-        y = np.array(label[mode], bool)
-        out[f"mode{mode}"] = {
-            s: fl.scores(
-                np.asarray(f.probability[mode][s])[rows], np.asarray(f.active[mode][s])[rows], y
-            )
-            for s in sorted(f.probability[mode])
-        }
+    calm = np.array(settled, bool)
+    out: dict[str, Any] = {
+        "windows_labelled": len(rows),
+        "windows_ringing": int((~calm).sum()),
+        "rule": a.truth[0].rule,
+    }
+    idx = np.array(rows, int)
+    for name, keep in (("", np.ones(len(rows), bool)), ("settled_", calm)):
+        for mode in fl.MODES:
+            y = np.array(label[mode], bool)[keep]
+            sel = idx[keep]
+            out[f"{name}mode{mode}"] = {
+                s: fl.scores(
+                    np.asarray(f.probability[mode][s])[sel],
+                    np.asarray(f.active[mode][s])[sel],
+                    y,
+                )
+                for s in sorted(f.probability[mode])
+            }
     return out

@@ -111,14 +111,30 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
     table = build_table(preset("dataset1"), plan, adc.orbit_points)
     out: dict = {"benchmark": "stream", "chunk_samples": chunk, "machine": machine()}
 
-    # (1) the emulator alone: generate each chunk into its sealed frame (what it publishes)
-    emu = FpgaEmulator(table, adc, plan.model_copy(update={"repeats": 0}), "bench", "b", 0)
-    emu.frames(0)
+    # (1) the emulator alone: generate each chunk into its sealed frame (what it
+    # publishes), playing the transients after each step, beside the same table with
+    # steady orbits only (the emulator before transients), alternated in one run
+    from dataclasses import replace
+
+    from afm_core.sim.fpga import table_transients
+
+    table.transients = table_transients(table, adc, plan)
+    steady = replace(table)
+    steady.transients = None
     n = max(8, int(node_seconds * fs / chunk))
-    t = time.perf_counter()
-    for _ in range(n):
-        emu.frames(0)  # each frame freed at once, as a publisher's is after its put
-    gen_s = time.perf_counter() - t
+    timings: dict[str, list[float]] = {"transients": [], "steady": []}
+    ringing = 0
+    for _ in range(2):
+        for name, tab in (("transients", table), ("steady", steady)):
+            emu = FpgaEmulator(tab, adc, plan.model_copy(update={"repeats": 0}), "bench", "b", 0)
+            emu.frames(0)
+            t = time.perf_counter()
+            for _ in range(n):
+                ringing += name == "transients" and emu.ringing() is not None
+                emu.frames(0)  # each frame freed at once, as a publisher's is after its put
+            timings[name].append(time.perf_counter() - t)
+    gen_s = min(timings["transients"])
+    emu = FpgaEmulator(table, adc, plan.model_copy(update={"repeats": 0}), "bench", "b", 0)
     payloads = [p for _ in range(n) for name, _, p in emu.frames(0) if name == keys.RAW]
     samples = n * chunk
     out["emulator"] = {
@@ -127,6 +143,9 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
         "ratio_to_realtime": round(samples / gen_s / fs, 2),
         "with_encoding_ratio": round(samples / gen_s / fs, 2),
         "ms_per_chunk": round(1e3 * gen_s / n, 3),
+        "ms_per_chunk_steady_only": round(1e3 * min(timings["steady"]) / n, 3),
+        "chunks_ringing_fraction": round(ringing / (2 * n), 3),
+        "transients": table.transients.summary(),
         "target_ratio": 3.0,
     }
 

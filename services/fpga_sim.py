@@ -36,6 +36,7 @@ from afm_core.sim.fpga import (
     check_sweep,
 )
 from afm_core.sim.params import SimParams, preset
+from afm_core.sim.truth import rule as truth_rule
 from afm_core.transport import Session, TransportConfig
 from services._runner import (
     StatusBeat,
@@ -89,6 +90,14 @@ class FpgaSimSettings(BaseModel):
     wait_s: Annotated[
         float, Field(description="The longest that wait lasts; then the run starts anyway", ge=0)
     ] = 60.0
+    truth: Annotated[
+        Literal["resonance", "ratio"],
+        Field(
+            description="What the truth's mode2_active/mode3_active mean: resonance (the "
+            "mode amplified by its internal resonance, docs/truth.md) or ratio (RMS(q_i)/"
+            "RMS(q1) above a fixed cut, the old rule)"
+        ),
+    ] = "resonance"
     transients: Annotated[
         bool,
         Field(
@@ -161,6 +170,7 @@ def compute_table(
         settings.sweep,
         settings.adc.orbit_points,
         progress=progress or progress_bars(quiet)("orbits and transients", total),
+        rule=truth_rule(settings.truth),
         adc=settings.adc if settings.transients else None,
         workers=workers,
     )

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from afm_core.sim.sweep import SweepResult
-from afm_core.sim.truth import ModeRule
+from afm_core.sim.truth import TruthRule, default_rule
 
 
 @dataclass
@@ -35,6 +35,7 @@ class Windows:
     omega: np.ndarray  # float64[M]
     ratio: np.ndarray  # float64[M, 2]: RMS(q2)/RMS(q1), RMS(q3)/RMS(q1) of the step
     active: np.ndarray  # bool[M, 2]: modes 2 and 3 active under the rule
+    sweep: np.ndarray  # int32[M]: which sweep (geometry) of a training set it came from
 
     def __len__(self) -> int:
         return int(self.x.shape[0])
@@ -110,16 +111,18 @@ def from_sweep(
     steady_samples: int = 1,
     noise_rms_nm: float = 0.0,
     rng: np.random.Generator | None = None,
-    rule: ModeRule | None = None,
+    rule: TruthRule | None = None,
     noisy_targets: bool = True,
+    sweep_index: int = 0,
 ) -> Windows:
     """Samples of every step of ``r``: its transient periods (if recorded) in order, then
     ``steady_samples`` copies of the steady orbit (each with its own noise).
 
     noisy_targets False: noise on the inputs only, the targets are the noise-free next
     period (the simulator knows it): a forecaster trained so learns the signal, and the
-    noise no longer dominates its loss."""
-    rule = rule or ModeRule()
+    noise no longer dominates its loss. sweep_index labels every sample (``Windows.sweep``)
+    so that samples of several sweeps stay traceable after :meth:`Windows.concat`."""
+    rule = rule or default_rule()
     rng = rng or np.random.default_rng(0)
     params = r.params
     n = r.points_per_period
@@ -150,4 +153,5 @@ def from_sweep(
         omega=r.omega[step],
         ratio=ratio,
         active=rule.active_steps(r)[step],
+        sweep=np.full(S * P, sweep_index, np.int32),
     )

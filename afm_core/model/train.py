@@ -3,8 +3,11 @@
 Data: dataset1 sweeps at several drive amplitudes, forward and backward, with the
 transient periods after every frequency step (steady orbits repeat exactly, so they
 alone teach nothing) and photodetector noise as the featurizer's windows carry it.
-Every fifth frequency is held out for validation. Adam, lr 1e-3, batch 25 (Table A.1);
-loss: mean squared error of the next horizon points of both channels, normalised, against
+Every fifth frequency is held out for validation. Or (``population`` N > 0) N geometries
+drawn from :data:`afm_core.model.population.CALIBRATION` (never the held-out family),
+each swept over its own grid with its own noise level, every fifth frequency of each
+grid held out. Adam, lr 1e-3, batch 25 (Table A.1); loss: mean squared error of the next
+horizon points of both channels, normalised (u-dot weighted by ``udot_weight``), against
 the noise-free next period (inputs carry the noise).
 
 Writes to OUT: checkpoint.pt (weights, the config that rebuilds the model, the
@@ -27,6 +30,7 @@ import numpy as np
 import torch
 
 from afm_core.model import export
+from afm_core.model import population as pop
 from afm_core.model.data import Windows, from_sweep
 from afm_core.model.qrnn import QRNN, QRNNConfig
 from afm_core.model.transforms import Normalisation, target_io
@@ -57,6 +61,22 @@ class TrainPreset:
     clean_targets: bool = True
     #: fit the mode-flag probes (afm_core.model.flags) after training and store them
     calibrate: bool = True
+    #: 0: dataset1 at y_values; N > 0: N geometries of population.CALIBRATION (y_values
+    #: and omega_step then unused: each member has its own drive and grid)
+    population: int = 0
+    #: the seed of the drawn geometries: afm eval draws its calibration members with
+    #: seed 0 and its in-family test members with 1000, so training ones are apart
+    population_seed: int = 2000
+    #: population: each member at the noise level it draws (False: noise_rms_nm for all)
+    member_noise: bool = True
+    #: weight of the u-dot channel in the training loss (1: plain MSE); the derivative
+    #: carries the higher harmonics k times louder than u does
+    udot_weight: float = 1.0
+
+
+#: transient periods a step when training on the population: the live emulator plays
+#: 100-900 periods after each step, the first ones matter most
+POPULATION_TRANSIENT_PERIODS = 50
 
 
 PRESETS = {
@@ -75,8 +95,16 @@ class History:
     seconds: list[float] = field(default_factory=list)
 
 
-def build_data(p: TrainPreset, progress: Callable[[str, int], Callable[[int], None] | None]):
-    """(train, validation) windows from dataset1 sweeps at p.y_values."""
+def build_data(
+    p: TrainPreset,
+    progress: Callable[[str, int], Callable[[int], None] | None],
+    cache: Path | None = None,
+    log: Callable[[str], None] = lambda line: None,
+) -> tuple[Windows, Windows]:
+    """(train, validation) windows: from dataset1 sweeps at p.y_values, or from
+    p.population geometries of the calibration ranges (:func:`population_data`)."""
+    if p.population > 0:
+        return population_data(p, training_members(p), progress, cache, log)
     rng = np.random.default_rng(p.seed)
     base = preset("dataset1")
     omegas = sweep_omegas(0.97, 1.07, p.omega_step)
@@ -105,6 +133,51 @@ def build_data(p: TrainPreset, progress: Callable[[str, int], Callable[[int], No
     f_index = np.round((w.omega - 0.97) / p.omega_step).astype(int)
     held = f_index % p.holdout_every == 0
     return w.subset(~held), w.subset(held)
+
+
+def training_members(p: TrainPreset) -> list[pop.Member]:
+    """The p.population geometries a population preset trains on (seeded)."""
+    return pop.sample(pop.CALIBRATION, p.population, p.population_seed, prefix="train")
+
+
+def population_data(
+    p: TrainPreset,
+    members: list[pop.Member],
+    progress: Callable[[str, int], Callable[[int], None] | None],
+    cache: Path | None = None,
+    log: Callable[[str], None] = lambda line: None,
+) -> tuple[Windows, Windows]:
+    """(train, validation) windows of ``members``, each swept forward and backward over
+    its own grid with p.transient_periods after every step (cached by content in
+    ``cache``), noise at its own level (or p.noise_rms_nm); every p.holdout_every-th
+    frequency of each member's grid held out. Windows.sweep indexes ``members``."""
+    from afm_core.model.evaluate.conditions import ONE_GAP_RMS_NM, simulate_member
+
+    rng = np.random.default_rng(p.seed)
+    train_parts, val_parts = [], []
+    for i, m in enumerate(members):
+        t = time.perf_counter()
+        r = simulate_member(m, p.model.points, p.transient_periods, cache, progress)
+        noise = m.noise_percent / 100 * ONE_GAP_RMS_NM if p.member_noise else p.noise_rms_nm
+        w = from_sweep(
+            r,
+            p.model.horizon,
+            steady_samples=2,
+            noise_rms_nm=noise,
+            rng=rng,
+            noisy_targets=not p.clean_targets,
+            sweep_index=i,
+        )
+        # by the index in the member's grid: the fine stretch makes the steps uneven
+        held = np.searchsorted(m.omegas, w.omega) % p.holdout_every == 0
+        train_parts.append(w.subset(~held))
+        val_parts.append(w.subset(held))
+        log(
+            f"geometry {i + 1}/{len(members)} {m.name}: K2 {m.params.K[1]:g}, "
+            f"K3 {m.params.K[2]:g}, y {m.params.y:g}, noise {noise:.3f} nm, {len(w)} windows "
+            f"({time.perf_counter() - t:.0f} s)"
+        )
+    return Windows.concat(train_parts), Windows.concat(val_parts)
 
 
 def model_io(w: Windows, target: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -144,8 +217,10 @@ def train(
     out: str | Path,
     progress: Callable[[str, int], Callable[[int], None] | None] = lambda label, n: None,
     log: Callable[[str], None] = print,
+    cache: Path | None = None,
 ) -> dict:
-    """Train preset ``p`` and write its checkpoint, artifact, manifest and loss plot."""
+    """Train preset ``p`` and write its checkpoint, artifact, manifest and loss plot
+    (population sweeps cached by content in ``cache``, if given)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(p.seed)
@@ -153,7 +228,7 @@ def train(
     # denormals, which the CPU handles ~7x slower (measured: 606 -> 87 ms a step).
     torch.set_flush_denormal(True)
     t0 = time.perf_counter()
-    tr, va = build_data(p, progress)
+    tr, va = build_data(p, progress, cache, log)
     xin, yout, _ = model_io(tr, p.target)
     norm = Normalisation.fit(xin)
     out_norm = Normalisation.fit(yout)  # targets on their own scale (a delta is small)
@@ -166,6 +241,7 @@ def train(
     model = QRNN(p.model)
     opt = torch.optim.Adam(model.parameters(), lr=p.lr)
     gen = torch.Generator().manual_seed(p.seed)
+    weight = torch.tensor([1.0, p.udot_weight]) / ((1.0 + p.udot_weight) / 2)
     hist = History()
     for epoch in range(p.epochs):
         model.train()
@@ -174,7 +250,7 @@ def train(
         total = 0.0
         for i in range(0, len(order), p.batch):
             idx = order[i : i + p.batch]
-            loss = torch.mean((model(xt[idx])[0] - yt[idx]) ** 2)
+            loss = torch.mean((model(xt[idx])[0] - yt[idx]) ** 2 * weight)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -182,8 +258,14 @@ def train(
             if cb:
                 cb(len(idx))
         model.eval()
-        with torch.no_grad():
-            val = float(torch.mean((model(xv)[0] - yv) ** 2))
+        with torch.no_grad():  # plain MSE, comparable whatever the loss's weights
+            val = float(
+                sum(
+                    torch.sum((model(xv[i : i + 512])[0] - yv[i : i + 512]) ** 2)
+                    for i in range(0, len(xv), 512)
+                )
+                / yv.numel()
+            )
         hist.train.append(total / len(xt))
         hist.val.append(val)
         hist.seconds.append(time.perf_counter() - t0)
@@ -211,12 +293,8 @@ def train(
         if p.target == "residual"
         else "none",
         "training": {
-            "data": f"dataset1, y in {list(p.y_values)}, Omega 0.97..1.07 step "
-            f"{p.omega_step}, forward and backward, {p.transient_periods} transient periods "
-            f"a step, noise {p.noise_rms_nm} nm RMS on the inputs"
-            f"{', noise-free targets' if p.clean_targets else ' and targets'}; "
-            f"every {p.holdout_every}th frequency "
-            "held out",
+            "data": _describe_data(p),
+            "udot_weight": p.udot_weight,
             "epochs": p.epochs,
             "batch": p.batch,
             "lr": p.lr,
@@ -249,6 +327,26 @@ def train(
     plot_losses(hist, out / "loss.png", p.name)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return manifest
+
+
+def _describe_data(p: TrainPreset) -> str:
+    targets = ", noise-free targets" if p.clean_targets else " and targets"
+    if p.population > 0:
+        members = training_members(p)
+        noise = "each geometry's own noise" if p.member_noise else f"noise {p.noise_rms_nm} nm RMS"
+        return (
+            f"{p.population} geometries of {pop.CALIBRATION.describe()} (seed "
+            f"{p.population_seed}: {', '.join(m.name for m in members)}), each over its own "
+            f"grid, forward and backward, {p.transient_periods} transient periods a step, "
+            f"{noise} on the inputs{targets}; every {p.holdout_every}th frequency of "
+            "each grid held out"
+        )
+    return (
+        f"dataset1, y in {list(p.y_values)}, Omega 0.97..1.07 step {p.omega_step}, forward "
+        f"and backward, {p.transient_periods} transient periods a step, noise "
+        f"{p.noise_rms_nm} nm RMS on the inputs{targets}; every {p.holdout_every}th "
+        "frequency held out"
+    )
 
 
 def plot_losses(hist: History, path: Path, title: str) -> None:

@@ -39,7 +39,7 @@ from afm_core.pipeline import FPGA_SIM, Stage
 from afm_core.sim import transients as tr
 from afm_core.sim.params import SimParams
 from afm_core.sim.sweep import SweepResult, run_sweep, sweep_count, sweep_omegas
-from afm_core.sim.truth import ModeRule
+from afm_core.sim.truth import TruthRule, default_rule
 
 NOISE_TABLE = 1 << 22
 #: Orbit table length: each steady orbit resampled (band-limited) onto this many phases
@@ -109,7 +109,7 @@ class SweepTable:
 
     result: SweepResult
     orbit_nm: np.ndarray  # float32[S, N]: deflection u at drive phases 2 pi j / N, nm
-    rule: ModeRule
+    rule: TruthRule
     #: the motion after each frequency step, for one acquisition's dwell (None: every
     #: step plays its steady orbit from its first sample)
     transients: tr.SweepTransients | None = None
@@ -119,8 +119,12 @@ class SweepTable:
     #: bool[S, 2]: modes 2 and 3 active at each step, by ``rule`` over the whole sweep
     active: np.ndarray = field(init=False, repr=False)
 
+    #: float[S, 2]: the rule's score of modes 2 and 3 at each step (what it cuts)
+    score: np.ndarray = field(init=False, repr=False)
+
     def __post_init__(self) -> None:
         self.active = self.rule.active_steps(self.result)
+        self.score = self.rule.score(self.result)
         tab = resample(self.orbit_nm.astype(np.float64), TABLE, axis=1).astype(np.float32)
         self.table_nm = np.concatenate([tab, tab[:, :1]], axis=1)
 
@@ -149,7 +153,7 @@ def build_table(
     plan: m.SweepPlan,
     points: int = 1500,
     progress: Callable[[int], None] | None = None,
-    rule: ModeRule | None = None,
+    rule: TruthRule | None = None,
     adc: AdcConfig | None = None,
     workers: int = 1,
 ) -> SweepTable:
@@ -160,7 +164,7 @@ def build_table(
     omegas = plan_omegas(params, plan)
     result = run_sweep(params, omegas, plan.direction, points, progress=progress)
     orbit = (result.u * result.nm_per_unit).astype(np.float32)
-    table = SweepTable(result, orbit, rule or ModeRule())
+    table = SweepTable(result, orbit, rule or default_rule())
     if adc is not None:
         table.transients = table_transients(table, adc, plan, progress, workers)
     return table
@@ -535,6 +539,8 @@ class FpgaEmulator:
             mode2_active=bool(active[0]),
             mode3_active=bool(active[1]),
             rule=self.table.rule.describe(),
+            score_q2=float(self.table.score[i, 0]),
+            score_q3=float(self.table.score[i, 1]),
             transient_samples=self.transient_samples(),
             settles=(t := self.ringing()) is None or t.settles,
         )

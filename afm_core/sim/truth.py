@@ -187,6 +187,15 @@ RULES: dict[str, type[ModeRule] | type[ResonanceRule]] = {
 }
 
 
+#: the rule the emulator's truth, training labels and afm eval use unless told otherwise
+DEFAULT_RULE = "resonance"
+
+
+def default_rule() -> ModeRule | ResonanceRule:
+    """The truth rule everything uses unless told otherwise (:data:`DEFAULT_RULE`)."""
+    return rule(DEFAULT_RULE)
+
+
 def rule(name: str, **settings) -> ModeRule | ResonanceRule:
     """The truth rule called ``name`` (see :data:`RULES`), its thresholds from ``settings``."""
     try:
@@ -209,8 +218,8 @@ def _spans(omega: np.ndarray, mask: np.ndarray) -> list[list[float]]:
 
 def sweep_summary(r: SweepResult, rule: TruthRule | None = None) -> dict:
     """Branches, hysteresis and peak modal ratios of a sweep, as plain numbers (Omega);
-    the active spans by ``rule`` (default the ratio rule, :class:`ModeRule`)."""
-    rule = rule or ModeRule()
+    the active spans by ``rule`` (default: :func:`default_rule`)."""
+    rule = rule or default_rule()
     out: dict = {"steps": r.n_steps, "y": r.y, "rule": rule.describe()}
     contact = r.min_gap <= r.alpha0
     active = rule.active_steps(r)

@@ -24,9 +24,10 @@ def _add_train(sub) -> None:
     tr = sub.add_parser(
         "train",
         help="train the QRNN forecaster on simulated sweeps, export TorchScript + manifest",
-        description="Train the QRNN on dataset1 sweeps (transient periods after every step, "
-        "noise as the featurizer sees it), every 5th frequency held out; writes "
-        "checkpoint.pt, model.ts, model.json and loss.png to --out.",
+        description="Train the QRNN on dataset1 sweeps, or with --population on N seeded "
+        "geometries of the calibration ranges (never the held-out family), with transient "
+        "periods after every step and noise as the featurizer sees it, every 5th frequency "
+        "held out; writes checkpoint.pt, model.ts, model.json and loss.png to --out.",
     )
     tr.add_argument(
         "--preset",
@@ -49,6 +50,34 @@ def _add_train(sub) -> None:
         "this period to the next",
     )
     tr.add_argument(
+        "--population",
+        type=int,
+        metavar="N",
+        help="train on N geometries drawn from the calibration ranges, each over its own grid "
+        "at its own noise level, with --transient-periods (default here: 50) after every "
+        "step; sweeps cached",
+    )
+    tr.add_argument(
+        "--population-seed", type=int, help="seed of the drawn geometries (default: 2000)"
+    )
+    tr.add_argument(
+        "--noise-nm",
+        type=float,
+        help="input noise, nm RMS a sample (default: the preset's 0.035; with --population: "
+        "each geometry's own)",
+    )
+    tr.add_argument(
+        "--udot-weight",
+        type=float,
+        help="weight of the u-dot channel in the loss, u's being 1 (default: 1)",
+    )
+    tr.add_argument(
+        "--no-calibrate",
+        action="store_true",
+        help="skip the mode-flag probes after training (afm eval calibrates its own)",
+    )
+    tr.add_argument("--no-cache", action="store_true", help="re-simulate population sweeps")
+    tr.add_argument(
         "--noisy-targets",
         action="store_true",
         help="train on noisy next periods (default: noise on the inputs, noise-free targets)",
@@ -60,7 +89,10 @@ def _add_train(sub) -> None:
 def _cmd_train(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from afm_core.model.train import PRESETS, train
+    from afm_core.model.train import POPULATION_TRANSIENT_PERIODS, PRESETS, train
+
+    if args.population is not None and args.population < 1:
+        raise UserError("--population needs at least 1 geometry")
 
     p = PRESETS[args.preset]
     model = p.model
@@ -72,18 +104,39 @@ def _cmd_train(args: argparse.Namespace) -> int:
             horizon=None,
         )
     over = {"model": model}
-    for name in ("epochs", "seed", "omega_step", "transient_periods", "target"):
+    if args.population:
+        over["transient_periods"] = POPULATION_TRANSIENT_PERIODS
+    for name in (
+        "epochs",
+        "seed",
+        "omega_step",
+        "transient_periods",
+        "target",
+        "population",
+        "population_seed",
+        "udot_weight",
+    ):
         if getattr(args, name) is not None:
             over[name] = getattr(args, name)
     if args.y:
         over["y_values"] = tuple(args.y)
+    if args.noise_nm is not None:
+        over.update(noise_rms_nm=args.noise_nm, member_noise=False)
     if args.noisy_targets:
         over["clean_targets"] = False
+    if args.no_calibrate:
+        over["calibrate"] = False
+    cache = None
+    if args.population and not args.no_cache:
+        from afm_core.model.evaluate import cache_dir
+
+        cache = cache_dir()
     manifest = train(
         dataclasses.replace(p, **over),
         args.out,
         progress=progress_bars(args.quiet),
         log=lambda line: print(line, file=sys.stderr),
+        cache=cache,
     )
     print(json.dumps(manifest["metrics"], indent=2))
     return 0
@@ -136,6 +189,14 @@ def _add_eval(sub) -> None:
     ev.add_argument(
         "--transient", type=int, default=30, help="periods recorded after each step (default: 30)"
     )
+    ev.add_argument(
+        "--truth",
+        choices=("resonance", "ratio"),
+        default="resonance",
+        help="what 'mode active' means: resonance (the mode amplified by its internal "
+        "resonance, docs/truth.md; the default) or ratio (RMS(q_i)/RMS(q1) above a fixed "
+        "cut, the old rule, for comparison)",
+    )
     ev.add_argument("--no-cache", action="store_true", help="re-simulate the built-in sweeps")
     ev.add_argument(
         "--update-manifest",
@@ -157,6 +218,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     output_folder(args.out)
     from afm_core.model import evaluate as ev
     from afm_core.model.predictor import DEFAULT_MODEL
+    from afm_core.sim.truth import rule
 
     sizes = {}
     if args.population:
@@ -174,6 +236,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         k_periods=args.k,
         seed=args.seed,
         transient=args.transient,
+        rule=rule(args.truth),
         **sizes,
     )
     result = ev.run_eval(

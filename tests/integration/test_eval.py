@@ -40,7 +40,7 @@ def test_afm_eval_writes_an_honest_summary_and_updates_the_manifest(tmp_path) ->
 
     result = json.loads((out / "eval.json").read_text())
     s = result["summary"]
-    assert "RMS(q3)/RMS(q1) >= 0.002" in result["rule"]
+    assert "quasi-static" in result["rule"]  # the resonance rule, the default
     assert s["grids_disjoint"] is True and result["disjoint"]["disjoint"] is True
     assert s["noise_percent"] == 1.0 and "K3" in s["heldout"]
     for mode in ("mode2", "mode3"):

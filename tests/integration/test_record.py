@@ -62,8 +62,12 @@ def _not_status(topic: str) -> bool:
 
 def _same_statuses(recorded: list[bytes], tapped: list[bytes]) -> bool:
     """Status beats run all the time and the tap joined later than the recorder: every
-    recorded beat from the tap's first one on is one the tap has, bytes equal."""
-    first = json.loads(tapped[0])["seq"] if tapped else 0
+    recorded beat from the tap's first one on is one the tap has, bytes equal (none, when
+    the service had stopped beating before the tap joined: fpga_sim.orbits, the beat of
+    its start-up computation)."""
+    if not tapped:
+        return True
+    first = json.loads(tapped[0])["seq"]
     later = [p for p in recorded if json.loads(p)["seq"] >= first]
     return set(later) <= set(tapped)
 

@@ -13,7 +13,7 @@ from afm_core.model.evaluate.conditions import noisy_runs, steady_windows
 from afm_core.model.evaluate.scoring import run_cells
 from afm_core.model.predictor import Predictor
 from afm_core.sim.sweep import SweepResult
-from afm_core.sim.truth import ModeRule
+from afm_core.sim.truth import TruthRule, default_rule
 
 
 def plot_all(
@@ -22,9 +22,11 @@ def plot_all(
     conditions: dict[str, SweepResult],
     out: Path,
     noise_nm: float,
+    rule: TruthRule | None = None,
 ) -> list[Path]:
     """The paper's Fig. 5 (forecast in the phase plane), Fig. 6a (hidden-unit map across
-    frequency) and Fig. 3c/f (flag probabilities against the modal truth)."""
+    frequency) and Fig. 3c/f (flag probabilities against the truth rule's score)."""
+    rule = rule or default_rule()
     import matplotlib
 
     matplotlib.use("Agg")
@@ -113,12 +115,12 @@ def plot_all(
                         label=f"{src} {'fwd' if d > 0 else 'bwd'}",
                     )
             b = a.twinx()
+            score = np.maximum(rule.score(r)[:, col], 1e-12)
             for d, style in ((1, "-"), (-1, ":")):
                 sel = order[r.direction[order] == d]
-                b.semilogy(r.omega[sel], r.ratio(mode)[sel], style, color="k", lw=0.8)
-            thr = (ModeRule().mode2_ratio, ModeRule().mode3_ratio)[col]
-            b.axhline(thr, color="k", lw=0.5, ls="--")
-            b.set_ylabel(f"RMS(q{mode})/RMS(q1)")
+                b.semilogy(r.omega[sel], score[sel], style, color="k", lw=0.8)
+            b.axhline(rule.thresholds()[col], color="k", lw=0.5, ls="--")
+            b.set_ylabel(f"truth score, mode {mode}")
             a.set_ylim(-0.05, 1.05)
             a.set_ylabel(f"P(mode {mode})")
             a.set_title(f"{name}: mode {mode}")

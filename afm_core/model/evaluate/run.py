@@ -243,7 +243,9 @@ def run_eval(
     for f in ship:
         f.default_source = {int(m): s for m, s in result["default_sources"].items()}
     conds = {n: r for rs in data["conditions"].values() for n, r in list(rs.items())[:1]}
-    figures = plot_all(preds[0], ship[0], conds, out, cfg.noise_percent / 100 * ONE_GAP_RMS_NM)
+    figures = plot_all(
+        preds[0], ship[0], conds, out, cfg.noise_percent / 100 * ONE_GAP_RMS_NM, cfg.rule
+    )
     log("wrote " + ", ".join(str(p) for p in [out / "eval.json", out / "card.md", *figures]))
     if update_manifest:
         write_cards(models, ship, result, cfg)

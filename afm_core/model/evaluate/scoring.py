@@ -163,9 +163,9 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         if self.rule is None:
-            from afm_core.sim.truth import ModeRule
+            from afm_core.sim.truth import default_rule
 
-            self.rule = ModeRule()
+            self.rule = default_rule()
 
 
 def summary_line(per_condition: dict) -> str:
