@@ -15,7 +15,7 @@ from afm_core.model.predictor import Predictor
 from afm_core.model.shipped import DEFAULT_MODEL, default_points
 from afm_core.sim.params import preset
 from afm_core.sim.sweep import run_sweep, sweep_omegas
-from afm_core.sim.truth import ModeRule
+from afm_core.sim.truth import default_rule
 
 
 @pytest.fixture(scope="module")
@@ -44,16 +44,16 @@ def test_manifest_carries_calibrated_flags_and_its_card(pred) -> None:
     assert set(fset.probes) == {2, 3}
     assert all(set(p) == set(fl.SOURCES) for p in fset.probes.values())
     assert set(fset.default_source.values()) <= {"qrnn", "harmonic"}
-    assert "RMS(q2)/RMS(q1)" in fset.rule
+    assert fset.rule == default_rule().describe()  # calibrated on the truth everything uses
     assert m["points_per_period"] == default_points()
     pred.check_stream(default_points(), ["u_nm", "udot_nm_per_s"])
 
 
 def test_flags_follow_mode_two_across_a_fresh_sweep(pred) -> None:
-    """dataset1, y = 0.0063, forward: mode 2 grows towards the end of the tapping branch
-    (RMS(q2)/RMS(q1) 2.6e-3 at Omega 1 to 8.5e-2 at 1.055)."""
+    """dataset1, y = 0.0063, forward: mode 2's amplification grows along the tapping
+    branch toward the 6:1 resonance that ends it (active from Omega 1.018 to 1.054)."""
     r = run_sweep(preset("dataset1"), sweep_omegas(0.99, 1.055, 0.005), "forward", pred.points)
-    active = ModeRule().active(r.rms_q)[:, 0]
+    active = default_rule().active_steps(r)[:, 0]
     assert not active[0] and active[-1]
     x = steady_windows(r)
     feats = fl.window_features(x, pred(x).cells)
