@@ -162,8 +162,8 @@ def compute_table(
     """The steady orbits of the settings' sweep and their transients (a progress bar on
     stderr unless ``quiet``, or ``progress`` called with 1 after every step's orbit and
     transient); ValueError if some frequency has none (NaN orbits, whose Truth would end
-    the service at its first tick). workers: threads for the transients (1 while a run
-    plays)."""
+    the service at its first tick). workers: threads for the transients (nothing plays
+    while a sweep is computed: a run is refused until it is in force)."""
     total = build_work(settings.sim, settings.sweep, settings.transients)
     table = build_table(
         settings.sim,
@@ -204,7 +204,8 @@ class SweepJob:
     def _run(self) -> None:
         t0 = time.monotonic()
         try:
-            self.table = compute_table(self.settings, quiet=True, progress=self._step)
+            # no run plays while a sweep is computed (start is refused): both cores
+            self.table = compute_table(self.settings, quiet=True, progress=self._step, workers=2)
             log.info("sweep computed in %.1f s", time.monotonic() - t0)
         except Cancelled:
             self.error = f"cancelled after {self.computed} of {self.steps} orbits and transients"

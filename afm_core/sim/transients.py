@@ -177,7 +177,7 @@ def compute_transients(
     repeats: the plan's (0: until stopped); the steps of later repeats that differ from
     the first are computed when there are any. progress, when given, is called with 1
     after each step of the first repeat (from the threads). workers: threads integrating
-    at once (1 while a run plays: the other core is the pipeline's).
+    at once (the integrator releases the GIL; 1 where the other core is busy).
     """
     S = r.n_steps
     dwell = np.maximum(1, np.rint(np.asarray(dwell_periods, dtype=float))).astype(int)
