@@ -89,6 +89,9 @@ def test_offline_analysis_reproduces_the_recorded_flags(recorded, tiny):
     # untrained units'): mode 2 is inactive throughout this short sweep
     assert r["truth"]["windows_labelled"] == r["windows_analysed"]
     assert r["truth"]["mode2"]["harmonic"]["positives"] == 0
+    # a table without transients: every window is a settled one
+    assert r["truth"]["windows_ringing"] == 0
+    assert r["truth"]["settled_mode3"] == r["truth"]["mode3"]
     assert r["speed"]["signal_s"] == pytest.approx(counts["raw"] * 65536 / 250e6, abs=1e-6)
     # flushed by message time (2 ms of publish time: every other chunk), other batches
     t = analyze.run(rec, config, batches="time")["live"]
