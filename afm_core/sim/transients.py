@@ -107,6 +107,25 @@ def _phase0_state(r: SweepResult, s: int) -> np.ndarray:
     return np.concatenate([r.q[s, :, 0], r.qdot[s, :, 0]])
 
 
+def ring_states(r: SweepResult, s: int, periods: int) -> tuple[np.ndarray, np.ndarray]:
+    """(q, qdot), each float64[periods, 3, N]: the motion over the first ``periods``
+    periods after step ``s`` of ``r`` from step s - 1's steady orbit at drive phase 0, at
+    the sweep's N points a period (what :func:`run_sweep` records as its transient
+    periods, for as long as asked: a mode that an internal resonance pumps up takes
+    hundreds of periods to reach its steady share)."""
+    if not 1 <= s < r.n_steps:
+        raise ValueError(f"step {s}: a transient needs a step before it (1..{r.n_steps - 1})")
+    n = r.points_per_period
+    steps, every = integration_grid(r.params, n)
+    rec = np.empty((periods * n, dynamics.STATE))
+    x0 = _phase0_state(r, s - 1)
+    dynamics.integrate(
+        x0, float(r.omega[s]), dynamics.pack(r.params), periods, steps, every, rec, np.empty(2)
+    )
+    states = rec.reshape(periods, n, dynamics.STATE).transpose(0, 2, 1)
+    return states[:, :3], states[:, 3:]
+
+
 def _to_samples(dev: np.ndarray, samples_per_period: float, counts_per_nm: float) -> tuple:
     """(int16 samples, scale): deviation ``dev`` (periods x N, nm, at drive phases j / N)
     read linearly at every ADC sample, in counts."""

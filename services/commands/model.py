@@ -190,6 +190,13 @@ def _add_eval(sub) -> None:
         "--transient", type=int, default=30, help="periods recorded after each step (default: 30)"
     )
     ev.add_argument(
+        "--onset-periods",
+        type=int,
+        default=600,
+        help="periods integrated after each step that switches a mode on, for the onset "
+        "latency (default: 600; a mode pumped up by its internal resonance takes hundreds)",
+    )
+    ev.add_argument(
         "--truth",
         choices=("resonance", "ratio"),
         default="resonance",
@@ -236,6 +243,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         k_periods=args.k,
         seed=args.seed,
         transient=args.transient,
+        onset_periods=args.onset_periods,
         rule=rule(args.truth),
         **sizes,
     )

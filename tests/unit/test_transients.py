@@ -165,3 +165,15 @@ def test_a_sweep_whose_transients_do_not_fit_is_refused_before_anything_is_compu
     check_sweep(params, AdcConfig(), plan, budget)  # steady orbits alone fit
     with pytest.raises(ValueError, match="shorter dwell"):
         check_sweep(params, AdcConfig(), plan, budget, transients=True)
+
+
+def test_ring_states_are_the_sweeps_transient_periods_for_as_long_as_asked() -> None:
+    r = run_sweep(
+        preset("dataset1"), np.array([1.050, 1.052]), "forward", 300, transient_periods=10
+    )
+    q, qdot = tr.ring_states(r, 1, 25)
+    assert q.shape == (25, 3, 300)
+    np.testing.assert_array_equal(q[:10], r.transient_q[1])
+    np.testing.assert_array_equal(qdot[:10], r.transient_qdot[1])
+    with pytest.raises(ValueError, match="step before it"):
+        tr.ring_states(r, 0, 5)

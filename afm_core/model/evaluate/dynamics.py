@@ -4,15 +4,16 @@ confirmed, and the forecast's skill against persistence over the first periods a
 each step (and after jumps).
 
 Onset latency: at every step where the truth switches a mode on (the step before it, in
-the same direction, had it off), the K transient periods after the step and then
-``steady_after`` periods of the steady orbit, each with its own noise, are read one
-window at a time as the live inference node reads them (each window alone, the model's
-state fresh), and debounced as it debounces (``DebounceConfig().windows`` consecutive
-windows at p >= the probe's threshold; the debouncer starts inactive at the step and its
-state is carried through the transient periods). Latency = periods from the step to the
-confirming window, inclusive (the debounce itself costs that many); a flag never
-confirmed within the K + steady_after periods is a miss (latency infinite: the median
-is then null when most are misses). The same debounce for every source.
+the same direction, had it off), the motion after the step is integrated from the
+previous step's orbit for :data:`ONSET_PERIODS` periods (as the live emulator plays it:
+a mode builds up over hundreds of periods, which the sweep's recorded transient periods
+are too few to show), each period with its own noise, read one window at a time as the
+live inference node reads them (each window alone, the model's state fresh), and
+debounced as it debounces (``DebounceConfig().windows`` consecutive windows at p >= the
+probe's threshold; the debouncer starts inactive at the step). Latency = periods from
+the step to the confirming window, inclusive (the debounce itself costs that many); a
+flag never confirmed within those periods is a miss (latency infinite: the median is
+then null when most are misses). The same debounce for every source.
 
 Forecast skill = 1 - MSE(model) / MSE(persistence) of u over the next period, against
 the noise-free truth, pooled over the first ``periods`` transient periods of every step;
@@ -27,12 +28,17 @@ import numpy as np
 from afm_core.inference import DebounceConfig
 from afm_core.model import flags as fl
 from afm_core.model.data import channels, featurizer_noise
-from afm_core.model.evaluate.conditions import ONE_GAP_RMS_NM, steady_windows
+from afm_core.model.evaluate.conditions import ONE_GAP_RMS_NM
 from afm_core.model.evaluate.scoring import features
 from afm_core.model.predictor import Predictor
 from afm_core.sim.sweep import SweepResult
+from afm_core.sim.transients import ring_states
 
 JUMP = 0.2
+#: periods read after an onset step: the motion integrated from the previous orbit for
+#: this long (a mode an internal resonance pumps up takes hundreds of periods: Q3 / pi =
+#: 290 periods is one decay time of mode 3 at Q3 = 900; the live emulator plays it so)
+ONSET_PERIODS = 600
 
 
 def onsets(r: SweepResult, rule) -> list[tuple[int, int]]:
@@ -74,30 +80,29 @@ def onset_latency(
     rule,
     noise_percent: float,
     rng: np.random.Generator,
-    steady_after: int = 10,
+    periods: int = ONSET_PERIODS,
     sources: tuple[str, ...] = ("qrnn", "untrained", "harmonic", "logistic"),
 ) -> dict:
     """Onset latency (periods) of every source's debounced flag, per mode and pooled."""
     debounce = DebounceConfig().windows
     noise_nm = noise_percent / 100 * ONE_GAP_RMS_NM
-    seqs, modes = [], []
+    modes: list[int] = []
+    per_event: list[dict] = []  # each event's probabilities, mode -> source -> (T,)
     for r in sweeps.values():
-        K = r.transient_q.shape[1]
-        if K == 0:
-            continue
         p = r.params
-        trans = channels(r.transient_q, r.transient_qdot, p.gap_nm, p.omega0_rad_s)
-        steady = steady_windows(r)
         for s, i in onsets(r, rule):
-            seqs.append(np.concatenate([trans[s], np.repeat(steady[s][None], steady_after, 0)]))
+            q, qdot = ring_states(r, s, periods)
+            x = channels(q, qdot, p.gap_nm, p.omega0_rad_s)[:, None]  # (T, 1, N, 2)
+            x = x + featurizer_noise(x.shape[:-1], noise_nm, rng)
+            per_event.append(fset.probabilities(features(pred, twin, x)))
             modes.append(i)
-    if not seqs:
+    if not per_event:
         return {"events": 0}
-    x = np.stack(seqs)  # (E, T, N, 2)
-    E, T = x.shape[:2]
-    x = x + featurizer_noise(x.shape[:-1], noise_nm, rng)
-    feats = features(pred, twin, x.reshape(E * T, 1, *x.shape[2:]))
-    probs = fset.probabilities(feats)
+    E, T = len(per_event), periods
+    probs = {
+        mode: {src: np.stack([e[mode][src] for e in per_event]) for src in per_event[0][mode]}
+        for mode in fl.MODES
+    }
     modes = np.asarray(modes)
     out: dict = {
         "events": int(E),
@@ -112,7 +117,7 @@ def onset_latency(
         for src in sources:
             if src not in probs[mode]:
                 continue
-            p = probs[mode][src].reshape(E, T)[sel]
+            p = probs[mode][src][sel]
             at = confirmed_at(p, fset.probes[mode][src].threshold, debounce)
             lat = np.where(at >= 0, at + 1, np.inf).astype(float)
             pooled[src] = np.concatenate([pooled.get(src, np.zeros(0)), lat])

@@ -126,7 +126,7 @@ def evaluate(
     t = time.perf_counter()
     dyn = {
         "onset_latency": onset_latency(
-            pred, twin, fset, held, cfg.rule, cfg.noise_percent, rng, cfg.steady_after
+            pred, twin, fset, held, cfg.rule, cfg.noise_percent, rng, cfg.onset_periods
         )
         if cfg.k_periods == 1
         else {"events": 0, "note": "measured for k = 1 only (the live node reads one window)"},

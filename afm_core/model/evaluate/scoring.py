@@ -157,7 +157,7 @@ class EvalConfig:
     infamily_members: int = 4
     heldout_members: int = 8
     transient: int = 30
-    steady_after: int = 10
+    onset_periods: int = 600
     forecast_periods: int = 5
     n_boot: int = BOOTSTRAP
 
