@@ -65,6 +65,9 @@ def targets(s: dict) -> dict:
     def f(v):
         return float("nan") if v is None else v
 
+    def g(v) -> str:
+        return "none" if v is None else f"{v:.3g}"
+
     m2, m3 = s["mode2"], s["mode3"]
     lat = s["onset_latency_periods"]
     lq, lh = (math.inf if lat[k] is None else lat[k] for k in ("qrnn", "harmonic"))
@@ -72,26 +75,30 @@ def targets(s: dict) -> dict:
     rows = {
         "mode3_qrnn_beats_untrained_by_0.05": (
             f(m3["qrnn_f1"]) >= f(m3["untrained_f1"]) + 0.05,
-            f"{m3['qrnn_f1']} vs {m3['untrained_f1']} + 0.05",
+            f"{g(m3['qrnn_f1'])} vs {g(m3['untrained_f1'])} + 0.05",
         ),
         "mode2_qrnn_within_0.02_of_harmonic": (
             f(m2["qrnn_f1"]) >= f(m2["harmonic_f1"]) - 0.02,
-            f"{m2['qrnn_f1']} vs {m2['harmonic_f1']} - 0.02",
+            f"{g(m2['qrnn_f1'])} vs {g(m2['harmonic_f1'])} - 0.02",
         ),
         "mode3_qrnn_within_0.02_of_harmonic": (
             f(m3["qrnn_f1"]) >= f(m3["harmonic_f1"]) - 0.02,
-            f"{m3['qrnn_f1']} vs {m3['harmonic_f1']} - 0.02",
+            f"{g(m3['qrnn_f1'])} vs {g(m3['harmonic_f1'])} - 0.02",
         ),
         "forecast_skill_transient_above_0.3": (
             skill is not None and skill > 0.3,
-            f"{skill}",
+            g(skill),
         ),
         "qrnn_onset_latency_at_most_harmonic": (
             lq <= lh and math.isfinite(lq),
-            f"{lat['qrnn']} vs {lat['harmonic']} periods",
+            f"{g(lat['qrnn'])} vs {g(lat['harmonic'])} periods",
         ),
     }
     return {k: {"met": bool(v[0]), "measured": v[1]} for k, v in rows.items()}
+
+
+def _g(v) -> str:
+    return "none" if v is None else f"{v:.3g}"
 
 
 def _ci(d: dict) -> str:
@@ -150,10 +157,12 @@ def card_document(result: dict) -> str:
         "",
         card_markdown(result["flags"], result["conditions"]),
         "",
-        f"Forecast skill (1 - MSE/MSE persistence, first periods after steps): "
-        f"{s['forecast_skill_transient']}; after jumps: {s['forecast_skill_jumps']}",
+        "Forecast skill (1 - MSE/MSE persistence, first periods after steps): "
+        f"{_g(s['forecast_skill_transient'])}; after jumps: {_g(s['forecast_skill_jumps'])}",
         "",
-        f"Onset latency (median periods, {s['onset_events']} onsets): {s['onset_latency_periods']}",
+        f"Onset latency (median periods from the step to the confirmed flag, "
+        f"{s['onset_events']} onsets; none: most never confirmed): "
+        + ", ".join(f"{k} {_g(v)}" for k, v in s["onset_latency_periods"].items()),
         "",
         f"Calibration and evaluation disjoint: {s['grids_disjoint']}",
         "",
