@@ -225,7 +225,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     output_folder(args.out)
     from afm_core.model import evaluate as ev
     from afm_core.model.predictor import DEFAULT_MODEL
-    from afm_core.sim.truth import rule
 
     sizes = {}
     if args.population:
@@ -244,7 +243,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         transient=args.transient,
         onset_periods=args.onset_periods,
-        rule=rule(args.truth),
+        rule=ev.truth_rule(args.truth),
         **sizes,
     )
     result = ev.run_eval(

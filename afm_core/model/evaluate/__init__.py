@@ -72,6 +72,7 @@ from afm_core.model.evaluate.scoring import (
     run_cells,
     summary_line,
 )
+from afm_core.sim.truth import rule as truth_rule
 
 __all__ = [
     "CALIBRATIONS",
@@ -122,6 +123,7 @@ __all__ = [
     "sweeps_for",
     "sweeps_of",
     "targets",
+    "truth_rule",
     "untrained_twin",
     "write_cards",
 ]
