@@ -108,7 +108,7 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
     fs = REALTIME_SPS
     adc = AdcConfig(chunk_samples=chunk)
     plan = _stream_plan(seconds, chunk, fs)
-    table = build_table(preset("dataset1"), plan, adc.orbit_points)
+    table = build_table(preset("dataset1"), plan, adc.orbit_points, adc=adc)
     out: dict = {"benchmark": "stream", "chunk_samples": chunk, "machine": machine()}
 
     # (1) the emulator alone: generate each chunk into its sealed frame (what it
@@ -116,9 +116,6 @@ def bench_stream(seconds: float = 2.0, chunk: int = 262144, node_seconds: float 
     # steady orbits only (the emulator before transients), alternated in one run
     from dataclasses import replace
 
-    from afm_core.sim.fpga import table_transients
-
-    table.transients = table_transients(table, adc, plan)
     steady = replace(table)
     steady.transients = None
     n = max(8, int(node_seconds * fs / chunk))

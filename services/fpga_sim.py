@@ -157,13 +157,12 @@ def compute_table(
     settings: FpgaSimSettings,
     quiet: bool = False,
     progress: Callable[[int], None] | None = None,
-    workers: int = 1,
 ) -> SweepTable:
     """The steady orbits of the settings' sweep and their transients (a progress bar on
     stderr unless ``quiet``, or ``progress`` called with 1 after every step's orbit and
     transient); ValueError if some frequency has none (NaN orbits, whose Truth would end
-    the service at its first tick). workers: threads for the transients (nothing plays
-    while a sweep is computed: a run is refused until it is in force)."""
+    the service at its first tick). The transients use both cores: nothing plays while a
+    sweep is computed (a run is refused until it is in force)."""
     total = build_work(settings.sim, settings.sweep, settings.transients)
     table = build_table(
         settings.sim,
@@ -172,7 +171,7 @@ def compute_table(
         progress=progress or progress_bars(quiet)("orbits and transients", total),
         rule=truth_rule(settings.truth),
         adc=settings.adc if settings.transients else None,
-        workers=workers,
+        workers=2,
     )
     if not (np.isfinite(table.table_nm).all() and np.isfinite(table.result.rms_q).all()):
         raise ValueError("no steady orbit at some of its frequencies")
@@ -204,8 +203,7 @@ class SweepJob:
     def _run(self) -> None:
         t0 = time.monotonic()
         try:
-            # no run plays while a sweep is computed (start is refused): both cores
-            self.table = compute_table(self.settings, quiet=True, progress=self._step, workers=2)
+            self.table = compute_table(self.settings, quiet=True, progress=self._step)
             log.info("sweep computed in %.1f s", time.monotonic() - t0)
         except Cancelled:
             self.error = f"cancelled after {self.computed} of {self.steps} orbits and transients"
@@ -626,8 +624,7 @@ def main(settings: FpgaSimSettings, transport: TransportConfig, quiet: bool = Fa
             gauges=lambda: {"orbits_progress": done[0] / max(steps, 1)},
         ):
             try:
-                # nothing plays yet: both cores integrate the transients
-                table = compute_table(settings, quiet=True, progress=progress, workers=2)
+                table = compute_table(settings, quiet=True, progress=progress)
             except ValueError as exc:
                 print(f"fpga_sim: error: the sweep cannot be played: {exc}", file=sys.stderr)
                 return 2

@@ -181,17 +181,18 @@ def transient_tolerance_nm(adc: AdcConfig) -> float:
     return 0.5 * adc.volts_per_lsb * adc.nm_per_volt
 
 
+def played_hz(table: SweepTable, adc: AdcConfig) -> np.ndarray:
+    """float64[S]: the drive frequency each step of ``table`` really plays under ``adc``
+    (P fs / L of its cycle, as :meth:`FpgaEmulator.frequency_hz` says)."""
+    fs, f0 = adc.sample_rate_hz, table.result.f0_hz
+    cycles = [cycle(fs / (w * f0)) for w in table.result.omega]
+    return np.array([P * fs / L for P, L in cycles])
+
+
 def dwell_periods(table: SweepTable, adc: AdcConfig, plan: m.SweepPlan) -> np.ndarray:
     """float64[S]: the drive periods each step of ``table`` dwells under ``adc``."""
     n = chunks_per_step(adc, plan) * adc.chunk_samples
-    fs, f0 = adc.sample_rate_hz, table.result.f0_hz
-    played = np.array([_played_hz(fs, w * f0) for w in table.result.omega])
-    return n * played / fs
-
-
-def _played_hz(fs: float, f_hz: float) -> float:
-    P, L = cycle(fs / f_hz)
-    return P * fs / L
+    return n * played_hz(table, adc) / adc.sample_rate_hz
 
 
 def table_transients(
@@ -203,13 +204,10 @@ def table_transients(
 ) -> tr.SweepTransients:
     """Every step's transient as ``adc`` plays ``plan`` (its dwell, its ADC step), on
     ``workers`` threads."""
-    n = chunks_per_step(adc, plan) * adc.chunk_samples
-    fs, f0 = adc.sample_rate_hz, table.result.f0_hz
-    played = np.array([_played_hz(fs, w * f0) for w in table.result.omega])
     return tr.compute_transients(
         table.result,
-        n * played / fs,
-        fs / played,
+        dwell_periods(table, adc, plan),
+        adc.sample_rate_hz / played_hz(table, adc),
         1.0 / (adc.volts_per_lsb * adc.nm_per_volt),
         transient_tolerance_nm(adc),
         plan.repeats,
@@ -266,59 +264,47 @@ def step_signal(table_counts: np.ndarray, samples_per_period: float) -> StepSign
 
 
 @nb.njit(cache=True, nogil=True)
-def _synth(clean, pos, noise, noise_offset, lo, hi, out):
-    """out[i] = round(clip(clean[(pos + i) % L] + noise[noise_offset + i], lo, hi)), in
-    ADC counts (lo, hi: float32); returns the position after the last sample.
+def _synth(clean, pos, noise, noise_offset, ring, scale, lo, hi, out):
+    """out[i] = round(clip(clean[(pos + i) % L] + ring[i] * scale + noise[noise_offset +
+    i], lo, hi)), in ADC counts (lo, hi: float32); ``ring`` (int16, a transient's
+    deviation, ``scale`` counts a unit) covers out's first len(ring) samples, none when
+    empty. Returns the position after the last sample.
 
     No modulo and no branch inside the loops, a contiguous run of the buffer at a time,
     and the rounding as a truncation of a positive float32: each run vectorises
-    (measured here: 0.043 ms a 262 144-sample chunk, 12x a float floor and an int clip).
+    (measured here: 0.04 ms a 262 144-sample chunk, 12x a float floor and an int clip;
+    0.06 ms with a transient added).
     """
     n = out.shape[0]
     L = clean.shape[0]
+    m = min(n, ring.shape[0])
     shift = np.float32(0.5) - lo  # clip(v) - lo + 0.5 >= 0.5: truncation is rounding
-    base = np.int32(lo)
-    i = 0
-    while i < n:
-        run = min(n - i, L - pos)
-        c = clean[pos : pos + run]
-        z = noise[noise_offset + i : noise_offset + i + run]
-        o = out[i : i + run]
-        for j in range(run):
-            v = min(max(c[j] + z[j], lo), hi)
-            o[j] = np.int32(v + shift) + base
-        i += run
-        pos += run
-        if pos == L:
-            pos = 0
-    return pos
-
-
-@nb.njit(cache=True, nogil=True)
-def _synth_ringing(clean, pos, noise, noise_offset, ring, scale, lo, hi, out):
-    """:func:`_synth` with a transient's deviation ``ring`` (int16, times ``scale`` in
-    counts) added, one sample of it to each of ``out``'s first ``len(ring)``; returns the
-    position after them (the rest of ``out`` is :func:`_synth`'s)."""
-    n = min(out.shape[0], ring.shape[0])
-    L = clean.shape[0]
-    shift = np.float32(0.5) - lo
     base = np.int32(lo)
     k = np.float32(scale)
     i = 0
     while i < n:
-        run = min(n - i, L - pos)
+        run = min((m if i < m else n) - i, L - pos)  # ends where the buffer or ring does
         c = clean[pos : pos + run]
         z = noise[noise_offset + i : noise_offset + i + run]
-        e = ring[i : i + run]
         o = out[i : i + run]
-        for j in range(run):
-            v = min(max(c[j] + z[j] + k * np.float32(e[j]), lo), hi)
-            o[j] = np.int32(v + shift) + base
+        if i < m:
+            e = ring[i : i + run]
+            for j in range(run):
+                v = min(max(c[j] + z[j] + k * np.float32(e[j]), lo), hi)
+                o[j] = np.int32(v + shift) + base
+        else:
+            for j in range(run):
+                v = min(max(c[j] + z[j], lo), hi)
+                o[j] = np.int32(v + shift) + base
         i += run
         pos += run
         if pos == L:
             pos = 0
     return pos
+
+
+#: what :func:`_synth` adds when nothing rings
+_NO_RING = np.zeros(0, np.int16)
 
 
 def chunks_per_step(adc: AdcConfig, plan: m.SweepPlan) -> int:
@@ -464,10 +450,9 @@ class FpgaEmulator:
         f0 = table.result.f0_hz
         self._signals = [step_signal(tab[st.index], fs / (st.omega * f0)) for st in self._steps]
         # load the compiled kernel now, not on the clock's first chunk (~0.1 s)
-        _synth(self._signals[0].counts, 0, self._noise, 0, *self._clip, np.empty(1, np.int16))
-        _synth_ringing(
-            self._signals[0].counts, 0, self._noise, 0, np.zeros(1, np.int16), 1.0,
-            *self._clip, np.empty(1, np.int16),
+        _synth(
+            self._signals[0].counts, 0, self._noise, 0, _NO_RING, 1.0, *self._clip,
+            np.empty(1, np.int16),
         )  # fmt: skip
         self._y_nm = params.y * params.gap_nm
         self._phase = 0.0  # drive phase at the next sample, fraction of a period
@@ -633,19 +618,13 @@ class FpgaEmulator:
         )
         buf, views = m.frame(chunk, {"samples": (n,)})
         noise_at = int(self._rng.integers(0, self._noise.shape[0] - n + 1))
-        samples = views["samples"]
-        pos, done = self._at, 0
-        ring = self.ringing()
-        if ring is not None:
+        ring, scale = _NO_RING, 1.0
+        if (t := self.ringing()) is not None:
             at = self._ring_offset() + self.sample - self._step_first
-            part = ring.samples[at : at + n]
-            if part.size:
-                pos = _synth_ringing(
-                    sig.counts, pos, self._noise, noise_at, part, ring.scale, *self._clip, samples
-                )
-                done = part.size
-        if done < n:
-            _synth(sig.counts, pos, self._noise, noise_at + done, *self._clip, samples[done:])
+            ring, scale = t.samples[at : at + n], t.scale
+        _synth(
+            sig.counts, self._at, self._noise, noise_at, ring, scale, *self._clip, views["samples"]
+        )
         out.append((keys.RAW, chunk, m.seal(buf)))
         self.chunk += 1
         self._lost = 0

@@ -159,10 +159,16 @@ def _ring(
     x = np.asarray(x0, dtype=float)
     done, calm = 0, 0
     every = steps // n_pts
+
+    def deviation(x: np.ndarray, periods: int) -> tuple[np.ndarray, np.ndarray]:
+        """Integrate ``periods`` from ``x``: (the state after, their u - ref, nm)."""
+        x, _ = dynamics.integrate(x, omega, p, periods, steps, every, rec[: periods * n_pts], ext)
+        u = rec[: periods * n_pts, :3].sum(axis=1).reshape(periods, n_pts) * nm
+        return x, u - ref
+
     while done < limit:
         nb = min(_BLOCK, limit - done)
-        x, _ = dynamics.integrate(x, omega, p, nb, steps, every, rec[: nb * n_pts], ext)
-        dev = rec[: nb * n_pts, :3].sum(axis=1).reshape(nb, n_pts) * nm - ref
+        x, dev = deviation(x, nb)
         small = np.abs(dev).max(axis=1) < tol_nm
         for i in range(nb):
             calm = calm + 1 if small[i] else 0
@@ -174,8 +180,7 @@ def _ring(
         done += nb
     # never settled within the step: two periods more, so a step that starts late in a
     # period still has its deviation to its last sample; the chain goes on from ``x``
-    dynamics.integrate(x, omega, p, 2, steps, every, rec[: 2 * n_pts], ext)
-    parts.append(rec[: 2 * n_pts, :3].sum(axis=1).reshape(2, n_pts) * nm - ref)
+    parts.append(deviation(x, 2)[1])
     return np.concatenate(parts), False, x
 
 

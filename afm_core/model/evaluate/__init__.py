@@ -28,11 +28,7 @@ driver.
 
 from afm_core.model.evaluate.baselines import logistic_features, untrained_twin
 from afm_core.model.evaluate.conditions import (
-    CAL_DATASET1,
-    CAL_GEOMETRIES,
-    CALIBRATIONS,
     EVAL_CONDITIONS,
-    GEOMETRY3,
     NOISE_PERCENT,
     ONE_GAP_RMS_NM,
     Condition,
@@ -75,12 +71,8 @@ from afm_core.model.evaluate.scoring import (
 from afm_core.sim.truth import rule as truth_rule
 
 __all__ = [
-    "CALIBRATIONS",
-    "CAL_DATASET1",
-    "CAL_GEOMETRIES",
     "EVAL_CONDITIONS",
     "EVAL_SOURCES",
-    "GEOMETRY3",
     "NOISE_PERCENT",
     "ONE_GAP_RMS_NM",
     "Condition",

@@ -23,7 +23,6 @@ from afm_core.sim.sweep import SweepResult, run_sweep, sweep_omegas
 
 ONE_GAP_RMS_NM = 7.07  # RMS of a sine of one gap (10 nm) amplitude: the noise unit
 NOISE_PERCENT = 1.0  # the noise of the headline numbers
-GEOMETRY3 = {"K": (1.0, 38.739, 297.0)}  # between dataset1 and dataset2
 
 
 @dataclass(frozen=True)
@@ -38,7 +37,6 @@ class Condition:
     coarse: tuple[float, float, float] = (0.97, 1.07, 0.002)
     fine_step: float = 1e-4
     fine_halfwidth: float = 0.004
-    offset: float = 0.0  # shift of the whole grid (held-out frequencies)
 
     def params(self) -> SimParams:
         base = preset(self.preset)
@@ -50,8 +48,7 @@ class Condition:
         coarse = sweep_omegas(*self.coarse)
         half = self.fine_halfwidth
         fine = sweep_omegas(centre - half, centre + half, self.fine_step)
-        grid = np.union1d(np.round(coarse, 6), np.round(fine, 6)) + self.offset
-        return grid
+        return np.union1d(np.round(coarse, 6), np.round(fine, 6))
 
     def key(self, points: int, transient: int) -> str:
         text = json.dumps([asdict(self), points, transient], sort_keys=True, default=str)
@@ -69,26 +66,6 @@ EVAL_CONDITIONS = (
     ),
     Condition("d1_other_y", "dataset1 y=0.0026 (other drive amplitude)", "dataset1", 0.0026),
 )
-#: the calibration of the first versions (dataset1 at the training conditions, and a third
-#: geometry), kept for comparison; the shipped probes are calibrated on the population
-CAL_DATASET1 = tuple(
-    Condition(
-        f"cal_d1_y{y:g}", f"dataset1 y={y:g}, training frequencies", "dataset1", y, fine_step=2e-4
-    )
-    for y in (0.0063, 0.0041, 0.0031)
-)
-CAL_GEOMETRIES = CAL_DATASET1 + tuple(
-    Condition(
-        f"cal_g3_y{y:g}",
-        f"K=(1, 38.739, 297) y={y:g}",
-        "dataset1",
-        y,
-        overrides=GEOMETRY3,
-        fine_step=2e-4,
-    )
-    for y in (0.0063, 0.0041)
-)
-CALIBRATIONS = {"dataset1": CAL_DATASET1, "geometries": CAL_GEOMETRIES}
 
 
 def member_key(m: Member, points: int, transient: int) -> str:
@@ -100,6 +77,34 @@ def member_key(m: Member, points: int, transient: int) -> str:
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
+def _cached_sweep(
+    name: str,
+    key: str,
+    params: SimParams,
+    omegas: np.ndarray,
+    points: int,
+    transient: int,
+    cache: Path | None,
+    progress: Callable[[str, int], Callable[[int], None] | None],
+) -> SweepResult:
+    """A sweep forward then backward, read from ``cache`` when it holds ``name-key``."""
+    path = cache / f"{name}-{key}.npz" if cache else None
+    if path is not None and path.exists():
+        return SweepResult.load(path)
+    r = run_sweep(
+        params,
+        omegas,
+        "both",
+        points,
+        progress=progress(name, 2 * omegas.size),
+        transient_periods=transient,
+    )
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        r.save(path)
+    return r
+
+
 def simulate_member(
     m: Member,
     points: int,
@@ -108,21 +113,8 @@ def simulate_member(
     progress: Callable[[str, int], Callable[[int], None] | None] = lambda label, n: None,
 ) -> SweepResult:
     """A population member's sweep (forward then backward), cached by content."""
-    path = cache / f"{m.name}-{member_key(m, points, transient)}.npz" if cache else None
-    if path is not None and path.exists():
-        return SweepResult.load(path)
-    r = run_sweep(
-        m.params,
-        m.omegas,
-        "both",
-        points,
-        progress=progress(m.name, 2 * m.omegas.size),
-        transient_periods=transient,
-    )
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        r.save(path)
-    return r
+    key = member_key(m, points, transient)
+    return _cached_sweep(m.name, key, m.params, m.omegas, points, transient, cache, progress)
 
 
 def sweeps_of(members, points: int, transient: int, cache: Path | None, progress) -> dict:
@@ -137,22 +129,8 @@ def simulate(
     progress: Callable[[str, int], Callable[[int], None] | None] = lambda label, n: None,
 ) -> SweepResult:
     """The condition's sweep (forward then backward), cached in ``cache`` by content."""
-    path = cache / f"{c.name}-{c.key(points, transient)}.npz" if cache else None
-    if path is not None and path.exists():
-        return SweepResult.load(path)
-    omegas = c.omegas()
-    r = run_sweep(
-        c.params(),
-        omegas,
-        "both",
-        points,
-        progress=progress(c.name, 2 * omegas.size),
-        transient_periods=transient,
-    )
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        r.save(path)
-    return r
+    key = c.key(points, transient)
+    return _cached_sweep(c.name, key, c.params(), c.omegas(), points, transient, cache, progress)
 
 
 def sweeps_for(conditions, points: int, transient: int, cache: Path | None, progress):

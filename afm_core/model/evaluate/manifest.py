@@ -28,7 +28,7 @@ def calibrate_model(
     calibrated on the population (each member at its own noise, one period), each mode's
     default source the one (QRNN probe or matched filter) with the higher F1 on the
     held-out family at ``noise_percent``."""
-    from afm_core.model.evaluate.model_card import better_source
+    from afm_core.model.evaluate.model_card import default_sources
     from afm_core.model.evaluate.run import calibrate, simulate_all
     from afm_core.model.evaluate.scoring import EvalConfig, flag_scores, labelled
 
@@ -47,12 +47,12 @@ def calibrate_model(
     )
     test = labelled(pred, None, data["conditions"]["heldout"], 1, noise_percent, cfg.rule, rng)
     held = flag_scores(fset, test, rng, 200)
-    for mode in fl.MODES:
-        f1s = {s: held[str(mode)][s]["f1"] for s in ("qrnn", "harmonic")}
-        fset.default_source[mode] = better_source(f1s)
+    for mode, src in default_sources({"heldout": held}).items():
+        fset.default_source[int(mode)] = src
+        f1 = {s: held[mode][s]["f1"] for s in ("qrnn", "harmonic")}
         log(
-            f"mode {mode}: held-out F1 qrnn {f1s['qrnn']:.2f}, harmonic {f1s['harmonic']:.2f} "
-            f"-> alerts from {fset.default_source[mode]}"
+            f"mode {mode}: held-out F1 qrnn {f1['qrnn']:.2f}, harmonic {f1['harmonic']:.2f} "
+            f"-> alerts from {src}"
         )
     d = shipped(fset).to_dict()
     d["noise_percent"] = noise_percent
