@@ -290,7 +290,9 @@ def test_afm_up_secure_runs_the_pipeline_for_a_read_only_controller(tmp_path) ->
         from afm_core.client import AlertClient
 
         client = AlertClient(ctl)  # the controller's API on its own session
-        assert client.state(timeout=10).state == "running"
+        # 30 s: once, in a loaded full run, the first query through the TLS router got no
+        # reply within 10 s (passes in 17 s alone); what delayed it is not known
+        assert client.state(timeout=30).state == "running"
         client.close()
         ctl_control = ctl.query(keys.key(INSTRUMENT, keys.CONTROL), b'{"command": "stop"}', 3)
         assert ctl_control == [], "a controller's command reached the instrument"
