@@ -7,6 +7,7 @@
 | run/start, run/stop | JSON RunStart / RunStop | fpga_sim |
 | control | JSON ControlRequest -> ControlReply (a queryable) | fpga_sim answers |
 | state | any query -> JSON ControlReply, read only (a queryable) | fpga_sim answers |
+| drive | JSON DriveRequest (none: a read) -> DriveReply, while scanning (a queryable) | fpga_sim |
 | periods | binary PeriodScalars: every period of a chunk | featurizer |
 | windows | binary PeriodWindows: u and u-dot of every k-th period | featurizer |
 | pred | binary Forecast: the next period forecast after each analysed window | inference |
@@ -26,6 +27,7 @@ RUN_START = "run/start"
 RUN_STOP = "run/stop"
 CONTROL = "control"
 STATE = "state"  # read only: access rules can allow it where they deny control
+DRIVE = "drive"  # the drive frequency alone: access rules allow it apart from control
 PERIODS = "periods"
 WINDOWS = "windows"
 PRED = "pred"
@@ -43,6 +45,7 @@ SCHEMAS = {
     RUN_STOP: "afm.RunStop",
     CONTROL: "afm.ControlReply",
     STATE: "afm.ControlReply",
+    DRIVE: "afm.DriveReply",
     PERIODS: "afm.PeriodScalars",
     WINDOWS: "afm.PeriodWindows",
     PRED: "afm.Forecast",

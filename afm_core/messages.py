@@ -240,6 +240,19 @@ class Truth(Message):
         bool,
         _f("False: the motion had not settled when the step ended (a long jump, period-k)"),
     ] = True
+    cause: Annotated[
+        Literal["sweep", "pixel", "drive", "drive_jump"],
+        _f(
+            "What began this state: a sweep step; while a sample is scanned, a new pixel "
+            "(the material under the tip may change), a drive command one grid step away "
+            "(its transient played), or further (no transient: the nearest orbit plays)"
+        ),
+    ] = "sweep"
+    pixel_x: Annotated[int, _f("Scanned sample: the pixel's column (-1: no sample)", ge=-1)] = -1
+    pixel_y: Annotated[int, _f("Scanned sample: the pixel's line (-1: no sample)", ge=-1)] = -1
+    material: Annotated[
+        str, _f("Scanned sample: the material under the tip (empty: no sample)")
+    ] = ""
 
 
 class Status(Message):
@@ -298,6 +311,42 @@ class ControlReply(BaseModel):
         str | None,
         _f("Why the last accepted sweep did not come into force (cancelled, or no orbit)"),
     ] = None
+
+
+class DriveRequest(BaseModel):
+    """Set the drive frequency while a sample is scanned (JSON payload of a query of
+    fpga_sim's drive queryable; a query without payload reads the drive and changes
+    nothing)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    drive_hz: Annotated[
+        float,
+        _f(
+            "The drive frequency, Hz: any value in the scan's range; the nearest frequency "
+            "of its grid plays from the next chunk",
+            gt=0,
+        ),
+    ]
+
+
+class DriveReply(BaseModel):
+    """fpga_sim's answer to a drive query: what plays, from when, and the grid."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    ok: Annotated[bool, _f("Whether the request was accepted (a read is always ok)")]
+    run_id: Annotated[str, _f("The run it applies to (empty: none running)")]
+    requested_hz: Annotated[float | None, _f("What was asked (null: a read)")] = None
+    drive_hz: Annotated[
+        float, _f("The drive frequency that plays (or will from applies_at_sample), Hz", ge=0)
+    ] = 0.0
+    applies_at_sample: Annotated[
+        int, _f("First sample at that frequency: the next chunk's first", ge=0)
+    ] = 0
+    grid_hz: Annotated[float, _f("Spacing of the frequencies a scan plays, Hz", ge=0)] = 0.0
+    range_hz: Annotated[list[float], _f("Lowest and highest frequency it plays, Hz")] = []
+    error: Annotated[str | None, _f("Why the request was refused")] = None
 
 
 # --- the featurizer -------------------------------------------------------------------
@@ -729,6 +778,8 @@ def json_schemas() -> dict[str, dict]:
     models = {cls.SCHEMA: cls for cls in BY_SCHEMA.values()}
     models["afm.ControlRequest"] = ControlRequest
     models["afm.ControlReply"] = ControlReply
+    models["afm.DriveRequest"] = DriveRequest
+    models["afm.DriveReply"] = DriveReply
     return {
         name: {
             "$schema": JSON_SCHEMA_DIALECT,

@@ -13,12 +13,13 @@ Zenoh's own mechanisms, written as Zenoh config files.
 | router.json5 | the router: TLS listener, the users, the access-control rules |
 | instrument.json5 | what every instrument service joins with (user ``instrument``) |
 | controller.json5 | what a controller joins with (user ``controller``) |
+| operator.json5 | what a closed-loop controller (``afm hold``) joins with (user ``operator``) |
 
 Every file that holds a secret is mode 0600; DIR, when it is made, 0700. An existing DIR
 that others may write to (group or world writable, /tmp's 1777 too) is refused: they
 could swap ca.pem or a client file for their own, and a chmod now would not undo what
 they may already have put there. Sessions join the router as clients on
-``tls/HOST:PORT`` with one of the two client files (``-m client -e tls/... -c FILE``).
+``tls/HOST:PORT`` with one of the three client files (``-m client -e tls/... -c FILE``).
 
 The rules (``access_rules``), default deny:
 - ``instrument`` may do everything on ``afm/**``: publish, subscribe, query, answer;
@@ -26,6 +27,9 @@ The rules (``access_rules``), default deny:
   them, and ask ``afm/*/state`` (read only), nothing else: it cannot publish raw data,
   periods or windows, cannot query the instrument's ``control`` queryable (its
   commands), and cannot declare a queryable of its own;
+- ``operator`` may do what ``controller`` may, and also subscribe to ``afm/*/modes`` and
+  ``afm/*/periods`` and receive them, and ask ``afm/*/drive`` (the drive frequency); it
+  cannot query ``control`` or publish either. ``controller`` cannot ask ``drive``;
 - any other session matches no subject and gets nothing.
 
 Certificates are made with ``cryptography`` (the reference Python binding of OpenSSL's
@@ -45,7 +49,7 @@ from pathlib import Path
 
 from afm_core import keys
 
-ROLES = ("instrument", "controller")
+ROLES = ("instrument", "controller", "operator")
 #: every message kind Zenoh's access control filters
 ALL_MESSAGES = [
     "put",
@@ -89,10 +93,17 @@ class SecureDir:
             raise ValueError(f"role {role!r} is not one of {ROLES}")
         return self.path / f"{role}.json5"
 
+    def files(self) -> tuple[Path, ...]:
+        """The files a network needs: the CA, the users, the router's and every client's."""
+        return (self.ca, self.path / USERS, self.router_config, *map(self.client_config, ROLES))
+
+    def missing(self) -> list[str]:
+        """The names of ``files()`` not there (a network made before a role was added
+        lacks that role's client file)."""
+        return [p.name for p in self.files() if not p.is_file()]
+
     def exists(self) -> bool:
-        return all(
-            p.is_file() for p in (self.ca, self.router_config, *map(self.client_config, ROLES))
-        )
+        return not self.missing()
 
 
 def access_rules() -> dict:
@@ -100,6 +111,14 @@ def access_rules() -> dict:
     prefix = keys.PREFIX
     read = [f"{prefix}/*/{keys.ALERTS}", f"{prefix}/*/{keys.STATUS}/**"]
     state = [f"{prefix}/*/{keys.STATE}"]
+    hold_read = [f"{prefix}/*/{keys.MODES}", f"{prefix}/*/{keys.PERIODS}"]
+    drive = [f"{prefix}/*/{keys.DRIVE}"]
+    controller_rules = [
+        "controller-subscribe",
+        "controller-receive",
+        "controller-ask-state",
+        "controller-state-reply",
+    ]
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -139,22 +158,53 @@ def access_rules() -> dict:
                 "permission": "allow",
                 "key_exprs": state,
             },
+            {  # the operator (afm hold) also reads modes and periods
+                "id": "operator-subscribe",
+                "messages": ["declare_subscriber"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": hold_read,
+            },
+            {
+                "id": "operator-receive",
+                "messages": ["put", "delete"],
+                "flows": ["egress"],
+                "permission": "allow",
+                "key_exprs": hold_read,
+            },
+            {  # and sets the drive: its query in, the reply out
+                "id": "operator-ask-drive",
+                "messages": ["query"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": drive,
+            },
+            {
+                "id": "operator-drive-reply",
+                "messages": ["reply"],
+                "flows": ["egress"],
+                "permission": "allow",
+                "key_exprs": drive,
+            },
         ],
         "subjects": [
             {"id": "instrument", "usernames": ["instrument"]},
             {"id": "controller", "usernames": ["controller"]},
+            {"id": "operator", "usernames": ["operator"]},
         ],
         "policies": [
             {"id": "instrument", "rules": ["instrument-all"], "subjects": ["instrument"]},
+            {"id": "controller", "rules": controller_rules, "subjects": ["controller"]},
             {
-                "id": "controller",
+                "id": "operator",
                 "rules": [
-                    "controller-subscribe",
-                    "controller-receive",
-                    "controller-ask-state",
-                    "controller-state-reply",
+                    *controller_rules,
+                    "operator-subscribe",
+                    "operator-receive",
+                    "operator-ask-drive",
+                    "operator-drive-reply",
                 ],
-                "subjects": ["controller"],
+                "subjects": ["operator"],
             },
         ],
     }
@@ -275,13 +325,20 @@ def init_secure_dir(
 ) -> SecureDir:
     """Make a secured network's CA, router certificate (valid for ``hosts``), passwords
     and config files in ``path``. Refuses (FileExistsError) to overwrite one that exists
-    unless ``force``: new passwords would lock out every machine configured with the old.
+    unless ``force``: new passwords would lock out every machine configured with the old;
+    one that holds part of a network (an older one, without a later role's file) too.
     ``seen_at``: the folder as the config files' readers will see it (a container's
     mount point, e.g. /secure); default: ``path`` itself, absolute. Refuses
     (ValueError) a folder others may write to (see the module docstring)."""
     sd = SecureDir(Path(path))
-    if sd.exists() and not force:
-        raise FileExistsError(f"{sd.path} already holds a secured network (force to remake it)")
+    missing = sd.missing()
+    if len(missing) < len(sd.files()) and not force:  # a part too: its passwords are in use
+        if not missing:
+            raise FileExistsError(f"{sd.path} already holds a secured network (force to remake it)")
+        raise FileExistsError(
+            f"{sd.path} holds part of a secured network, without {', '.join(missing)} (made "
+            "before those were?); force to remake it, with new passwords for every identity"
+        )
     if not hosts:
         raise ValueError("the router certificate needs at least one host name or address")
     check_private(sd.path)

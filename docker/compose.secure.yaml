@@ -9,6 +9,7 @@
 # Each service mounts only what it joins with: the CA and instrument.json5. A controller
 # elsewhere joins with controller.json5 and ca.pem:
 #     afm alerts -m client -e tls/HOST:7447 -c controller.json5   (made with --host HOST)
+# and afm hold (user operator: also modes, periods and the drive queryable) with operator.json5.
 # docker/secure/ holds passwords and keys: keep it out of images and version control.
 
 x-instrument-files: &instrument_files

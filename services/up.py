@@ -33,7 +33,7 @@ from pathlib import Path
 from afm_core import keys, pipeline
 from afm_core import messages as m
 from afm_core.pipeline import Stage
-from afm_core.security import SecureDir, init_secure_dir
+from afm_core.security import CA, USERS, SecureDir, init_secure_dir
 from afm_core.sim.params import PRESETS
 from afm_core.transport import DEFAULT_PORT, Session, TransportConfig, port_holder, port_in_use
 from services._runner import Stopper, raw_policy, setup_logging
@@ -533,7 +533,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="run it secured: a TLS router on --port with user/password authentication and "
         "access rules, every service its client as user 'instrument'; DIR holds the "
         "certificates and passwords (made by `afm secure init DIR` if missing). A "
-        "controller joins with -m client -e tls/localhost:PORT -c DIR/controller.json5",
+        "controller joins with -m client -e tls/localhost:PORT -c DIR/controller.json5 "
+        "(afm hold: DIR/operator.json5)",
     )
     p.add_argument(
         "--shm-mib",
@@ -590,13 +591,24 @@ def cli(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"afm up: error: {exc}", file=sys.stderr)
         return 2
-    if args.secure and not SecureDir(Path(args.secure)).exists():
-        try:
-            init_secure_dir(args.secure)
-        except (OSError, ValueError) as exc:
-            print(f"afm up: error: cannot make {args.secure}: {exc}", file=sys.stderr)
-            return 2
-        log.warning("made a new secured network in %s (certificates, passwords)", args.secure)
+    sd = SecureDir(Path(args.secure)) if args.secure else None
+    if sd is not None and not sd.exists():
+        need = {CA, USERS, sd.router_config.name, sd.client_config("instrument").name}
+        if need & set(sd.missing()):  # made here; refused where part of one is there
+            try:
+                init_secure_dir(args.secure)
+            except (OSError, ValueError) as exc:
+                print(f"afm up: error: cannot make {args.secure}: {exc}", file=sys.stderr)
+                return 2
+            log.warning("made a new secured network in %s (certificates, passwords)", sd.path)
+        else:  # an older network: what afm up joins with is there, a later client's file not
+            log.warning(
+                "%s has no %s: those clients cannot join (afm secure init --force %s remakes "
+                "it, with new passwords)",
+                sd.path,
+                ", ".join(sd.missing()),
+                sd.path,
+            )
     return main(args)
 
 

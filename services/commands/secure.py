@@ -21,11 +21,14 @@ def _add_init(sec_sub) -> None:
         description="Writes into DIR: ca.pem, router.pem (+ keys), users.txt, router.json5 "
         "(TLS listener, users, access rules: 'instrument' may do everything on afm/**, "
         "'controller' may only subscribe to alerts and status and ask the read-only "
-        "state, anyone else gets nothing), "
-        "instrument.json5 and controller.json5 for the clients. Secrets are mode 0600.",
+        "state, 'operator' (afm hold) that and also modes, periods and the drive queryable, "
+        "anyone else gets nothing), "
+        "instrument.json5, controller.json5 and operator.json5 for the clients. Secrets are "
+        "mode 0600.",
         epilog="Then: afm router -l tls/0.0.0.0:7447 -c DIR/router.json5 on the router host; "
         "every service with -m client -e tls/HOST:7447 -c DIR/instrument.json5; a controller "
-        "with -c DIR/controller.json5. Or all on one machine: afm up --secure DIR.",
+        "with -c DIR/controller.json5, afm hold with -c DIR/operator.json5. Or all on one "
+        "machine: afm up --secure DIR.",
     )
     si.add_argument("dir", help="folder to write (made if missing)")
     si.add_argument(
@@ -47,7 +50,7 @@ def _add_init(sec_sub) -> None:
 
 
 def _cmd_secure_init(args) -> int:
-    from afm_core.security import DEFAULT_HOSTS, init_secure_dir
+    from afm_core.security import DEFAULT_HOSTS, ROLES, init_secure_dir
 
     try:
         hosts = tuple(args.host or DEFAULT_HOSTS)
@@ -55,8 +58,6 @@ def _cmd_secure_init(args) -> int:
     except FileExistsError as exc:
         print(f"afm secure init: error: {exc}", file=sys.stderr)
         return 1
-    print(
-        f"wrote {sd.path}: router {sd.router_config.name}, clients instrument.json5, "
-        "controller.json5, CA ca.pem"
-    )
+    clients = ", ".join(sd.client_config(r).name for r in ROLES)
+    print(f"wrote {sd.path}: router {sd.router_config.name}, clients {clients}, CA ca.pem")
     return 0

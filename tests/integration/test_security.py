@@ -3,9 +3,11 @@
 Allowed and denied paths, each proved on a live router with the files `afm secure init`
 writes: the instrument identity does everything on afm/**; the controller receives alerts
 and status and may ask the read-only state, nothing else, and what it publishes or asks
-otherwise reaches nobody; a session without the CA, without a user, or with a wrong
-password is refused, and told why (Zenoh itself says only "Unable to connect"); the
-router logs each refusal at its default level.
+otherwise reaches nobody; the operator (afm hold) also receives modes and periods and
+asks the drive, which the controller cannot, and its control query reaches nobody; a
+session without the CA, without a user, or with a wrong password is refused, and told
+why (Zenoh itself says only "Unable to connect"); the router logs each refusal at its
+default level.
 """
 
 from __future__ import annotations
@@ -113,6 +115,58 @@ def test_controller_reads_alerts_and_status_and_can_do_nothing_else(secured) -> 
     for n in ("raw", "periods", "windows", "modes"):
         assert set(to_ctl.payloads(n)) <= {b"forged by the controller"}, (n, to_ctl.payloads(n))
     assert to_ctl.payloads("alerts").count(b"z") == 1
+
+
+def test_operator_asks_the_drive_and_reads_modes_the_controller_cannot(secured) -> None:
+    sd, _, client = secured
+    inst = client(sd.client_config("instrument"))
+    ctl = client(sd.client_config("controller"))
+    op = client(sd.client_config("operator"))
+    asked: dict[str, list[bytes]] = {keys.DRIVE: [], keys.CONTROL: []}
+
+    def answer(name: str):
+        def handler(payload: bytes) -> bytes:
+            asked[name].append(payload)
+            return b'{"drive_hz": 166000.0}' if name == keys.DRIVE else b'{"state": "running"}'
+
+        return handler
+
+    for name in asked:
+        inst.queryable(keys.key(INSTRUMENT, name), answer(name))
+    names = ("modes", "periods", "alerts", "raw", "windows")
+    to_op = Tap(op, *names, instrument=INSTRUMENT)
+    to_ctl = Tap(ctl, *names, instrument=INSTRUMENT)
+    to_inst = Tap(inst, "raw", instrument=INSTRUMENT)
+    pubs = {n: inst.publisher(keys.key(INSTRUMENT, n)) for n in names}
+    op_raw = op.publisher(keys.key(INSTRUMENT, keys.RAW))
+
+    def published_and_read(inbox: Tap) -> bool:
+        for pub in pubs.values():
+            pub.put(b"a")
+        return {"modes", "periods", "alerts"} <= inbox.names()
+
+    # allowed: the operator receives modes, periods and alerts, and its drive query is answered
+    to_op.wait(published_and_read, 20, "modes, periods and alerts at the operator")
+    drive = keys.key(INSTRUMENT, keys.DRIVE)
+    assert op.query(drive, b'{"drive_hz": 166000.0}', timeout=5) == [b'{"drive_hz": 166000.0}']
+    assert asked[keys.DRIVE] == [b'{"drive_hz": 166000.0}']
+    # denied: the controller's drive query and the operator's commands reach no queryable
+    assert ctl.query(drive, b'{"drive_hz": 1.0}', timeout=3) == []
+    assert op.query(keys.key(INSTRUMENT, keys.CONTROL), b'{"command": "stop"}', timeout=3) == []
+    op_raw.put(b"forged by the operator")
+    for pub in pubs.values():  # a last round: the links are still up
+        pub.put(b"z")
+    to_op.wait(lambda t: b"z" in t.payloads("modes"), 20, "the last round at the operator")
+    to_inst.wait(lambda t: b"z" in t.payloads("raw"), 20, "the last round at the instrument")
+    to_ctl.wait(lambda t: b"z" in t.payloads("alerts"), 20, "the last round at the controller")
+    time.sleep(0.5)
+    assert asked == {keys.DRIVE: [b'{"drive_hz": 166000.0}'], keys.CONTROL: []}
+    assert b"forged by the operator" not in to_inst.payloads("raw")
+    # denied: the operator received no raw data or windows (but its own), the controller
+    # no modes or periods
+    assert set(to_op.payloads("raw")) <= {b"forged by the operator"}
+    assert to_op.payloads("windows") == []
+    assert to_ctl.payloads("modes") == [] and to_ctl.payloads("periods") == []
 
 
 def _variant(sd, tmp_path: Path, name: str, edit) -> Path:

@@ -28,7 +28,8 @@ def test_init_writes_every_file_with_secrets_private(tmp_path) -> None:
     for role in ROLES:  # each client file carries its own user and that user's password
         auth = json.loads(sd.client_config(role).read_text())["transport"]["auth"]["usrpwd"]
         assert auth == {"user": role, "password": users[role]}
-    assert users["instrument"] != users["controller"] and len(users["controller"]) >= 32
+    assert len(set(users.values())) == len(ROLES)  # a password of its own each
+    assert all(len(users[r]) >= 32 for r in ROLES)
 
 
 def test_router_certificate_is_signed_by_the_ca_for_the_given_hosts(tmp_path) -> None:
@@ -58,6 +59,12 @@ def test_init_refuses_to_overwrite_unless_forced(tmp_path) -> None:
     assert (sd.path / "users.txt").read_text() == before
     init_secure_dir(sd.path, force=True)
     assert (sd.path / "users.txt").read_text() != before
+    # a network made before the operator role: its passwords are in use, kept too
+    before = (sd.path / "users.txt").read_text()
+    sd.client_config("operator").unlink()
+    with pytest.raises(FileExistsError, match="part of a secured network, without operator"):
+        init_secure_dir(sd.path)
+    assert (sd.path / "users.txt").read_text() == before
     with pytest.raises(ValueError, match="host"):
         init_secure_dir(tmp_path / "other", hosts=())
 
@@ -86,6 +93,40 @@ def test_controller_rules_read_only_alerts_and_status() -> None:
     assert allowed("egress", reads) == {"put", "delete"}
     assert allowed("ingress", state) == {"query"}
     assert allowed("egress", state) == {"reply"}
+
+
+def _grants(role: str) -> set[tuple[str, str, str]]:
+    """(flow, message, key expression) that ``role``'s policy allows."""
+    acl = access_rules()
+    rules = {r["id"]: r for r in acl["rules"]}
+    (policy,) = [p for p in acl["policies"] if p["subjects"] == [role]]
+    subject = {s["id"]: s for s in acl["subjects"]}[role]
+    assert subject["usernames"] == [role]
+    out = set()
+    for r in map(rules.__getitem__, policy["rules"]):
+        assert r["permission"] == "allow"
+        out |= {(f, m, k) for f in r["flows"] for m in r["messages"] for k in r["key_exprs"]}
+    return out
+
+
+def test_operator_rules_add_modes_periods_and_drive_to_the_controllers() -> None:
+    p = keys.PREFIX
+    drive, control = f"{p}/*/{keys.DRIVE}", f"{p}/*/{keys.CONTROL}"
+    hold = {f"{p}/*/{keys.MODES}", f"{p}/*/{keys.PERIODS}"}
+    status = f"{p}/*/{keys.STATUS}/**"
+    extra = {("ingress", "declare_subscriber", k) for k in hold}
+    extra |= {("egress", m, k) for k in hold for m in ("put", "delete")}
+    extra |= {("ingress", "query", drive), ("egress", "reply", drive)}
+    controller, operator = _grants("controller"), _grants("operator")
+    assert operator == controller | extra
+    assert not controller & extra  # the controller reads no modes or periods, asks no drive
+    assert all(k != drive for _, _, k in controller)
+    for g in (controller, operator):  # neither commands, publishes, answers, or reads **
+        granted = {k for _, _, k in g}
+        assert control not in granted and {k for k in granted if "**" in k} == {status}
+        assert {m for f, m, _ in g if f == "ingress"} == {"declare_subscriber", "query"}
+        assert {m for f, m, _ in g if f == "egress"} == {"put", "delete", "reply"}
+    assert {s["id"] for s in access_rules()["subjects"]} == set(ROLES)
 
 
 def test_router_config_is_one_zenoh_accepts(tmp_path) -> None:
