@@ -18,12 +18,19 @@ From what a recording holds (nothing is re-computed unless ``--analyze``):
 - ``timeline.png``: over signal time, the drive frequency, the truth's mode activity (a
   lane per mode), the alert source probabilities, and the alerts (onset solid, clear
   dashed);
+- ``maps.png``, only for a scanned sample (a truth with ``pixel_x`` >= 0): a panel a map,
+  one value a pixel (replay.maps): the material under the tip, the mean amplitude and
+  6th and 17th harmonics of the periods in the pixel, the share of its analysed windows
+  flagged for mode 2 and for mode 3, the share of its time the truth had mode 2 active,
+  and the drive frequency held (time-weighted); the caption gives the harmonic maps'
+  rank AUC against the material map;
 - ``index.html``: the figures (linked by relative name), each with a caption in words,
-  and a summary table.
+  and a summary table (with a scan: pixels mapped, the harmonic maps' AUCs).
 
 The output folder is ``-o DIR``, or beside the recording, named after it
 (``runs/a.mcap`` -> ``runs/a-report/``). A figure whose data the recording lacks is left
-out and the page says why. With ``--analyze`` a recording without ``modes`` is analysed
+out and the page says why (``missing``; ``skipped`` for maps.png of a recording that
+is not a scan). With ``--analyze`` a recording without ``modes`` is analysed
 offline first (replay.analyze) and its flags, activations and alerts are drawn instead.
 """
 
@@ -43,7 +50,7 @@ import numpy as np
 from afm_core import keys
 from afm_core import messages as m
 from afm_core.config import UserError, output_folder
-from replay import mcap_io
+from replay import maps, mcap_io
 from replay.offline import Flags, analysis_of
 
 #: at most this many periods are drawn in the frequency response (every k-th beyond)
@@ -72,19 +79,32 @@ class Run:
     modes: list[m.Modes] = field(default_factory=list)
     sample_rate_hz: float = 0.0
     windows_seen: int = 0
+    #: RunStart's config (the simulator's settings; a scan has "scan" and "sample")
+    config: dict[str, Any] = field(default_factory=dict)
+    #: the harmonic orders the periods messages recorded (periods["harmonics_nm"] holds
+    #: a column per order of maps.HARMONICS, NaN where a message lacks it)
+    harmonic_orders: list[int] = field(default_factory=list)
 
 
 def read(path: str | Path) -> dict[str, Run]:
     """Every run of a recording (by run id), from its periods, windows, pred, modes,
-    alerts and truth messages."""
+    alerts and truth messages, with its RunStart's config."""
     names = (keys.PERIODS, keys.WINDOWS, keys.PRED, keys.MODES, keys.ALERTS, keys.TRUTH)
+    topics = [f"{keys.PREFIX}/*/{n}" for n in (*names, keys.RUN_START)]
     runs: dict[str, Run] = defaultdict(Run)
-    for rec in mcap_io.read_messages(path, [f"{keys.PREFIX}/*/{n}" for n in names]):
+    configs: dict[str, dict[str, Any]] = {}
+    for rec in mcap_io.read_messages(path, topics):
         try:
             d = m.decode(rec.data)
         except m.MessageError:
             continue
-        add(runs[d.msg.run_id], d)
+        if isinstance(d.msg, m.RunStart):  # a run of its own only with data beside it
+            configs[d.msg.run_id] = dict(d.msg.config)
+        else:
+            add(runs[d.msg.run_id], d)
+    for run_id, config in configs.items():
+        if run_id in runs:
+            runs[run_id].config = config
     return dict(runs)
 
 
@@ -101,6 +121,13 @@ def add(run: Run, d: m.Decoded) -> None:
             "min_deflection_nm",
         ):
             run.periods[name].append(np.array(a[name]))
+        orders = list(msg.harmonic_orders)
+        run.harmonic_orders += [o for o in orders if o not in run.harmonic_orders]
+        h = np.full((msg.n_periods, len(maps.HARMONICS)), np.nan, np.float32)
+        for j, order in enumerate(maps.HARMONICS):
+            if order in orders:
+                h[:, j] = a["harmonics_nm"][:, orders.index(order)]
+        run.periods["harmonics_nm"].append(h)
     elif isinstance(msg, m.PeriodWindows):
         for p, f, w in zip(a["period_index"], a["drive_frequency_hz"], a["windows"], strict=True):
             run.windows_seen += 1
@@ -588,6 +615,139 @@ def plot_timeline(run: Run, wf: WindowFlags | None, path: Path) -> dict:
     return info
 
 
+def ordinal(n: int) -> str:
+    return f"{n}{'th' if 10 <= n % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(n % 10, 'th')}"
+
+
+def map_panels(pm: maps.PixelMaps, wf: WindowFlags | None, run: Run):
+    """(title, map, colour bar label, colour map, why it is empty) of each panel of
+    ``maps.png`` but the material's."""
+    orders = ", ".join(map(str, pm.harmonic_orders)) or "none"
+    no_periods = "no periods messages" if not run.periods else None
+    no_flags = "no modes messages" if wf is None else None
+    out = [("amplitude (nm)", pm.amplitude_nm, "nm", "viridis", no_periods)]
+    for h in maps.HARMONICS:
+        why = no_periods or (
+            f"the periods record no {ordinal(h)} harmonic\n(orders: {orders})"
+            if h in pm.missing_harmonics
+            else None
+        )
+        out.append((f"{ordinal(h)} harmonic (nm)", pm.harmonic_nm[h], "nm", "magma", why))
+    for mode, cmap in ((2, "Oranges"), (3, "Blues")):
+        out.append(
+            (
+                f"mode {mode}: windows flagged\n(fraction of analysed windows)",
+                pm.flagged[mode],
+                "fraction",
+                cmap,
+                no_flags,
+            )
+        )
+    out.append(
+        (
+            "truth: mode 2 active\n(fraction of the pixel's time)",
+            pm.truth_active[2],
+            "fraction",
+            "Oranges",
+            None,
+        )
+    )
+    out.append(("drive frequency held (kHz)", pm.drive_khz, "kHz", "cividis", None))
+    return out
+
+
+def figure_maps(run: Run, wf: WindowFlags | None):
+    """A panel a map of the scanned sample, [line, column] with line 0 at the top: the
+    material under the tip, the periods' mean amplitude and harmonics, the share of
+    analysed windows flagged for each mode, the truth's mode 2 share of the pixel's time
+    and the drive frequency held; grey where a pixel has no data."""
+    from matplotlib.colors import BoundaryNorm, ListedColormap
+    from matplotlib.ticker import MaxNLocator
+
+    plt = _plt()
+    pm = maps.pixel_maps(run, wf)
+    fig, axes = plt.subplots(2, 4, figsize=(15, 7), layout="constrained")
+    axes = axes.ravel()
+    extent = (-0.5, pm.nx - 0.5, pm.ny - 0.5, -0.5)
+
+    def frame(ax, title: str) -> None:
+        ax.set_title(title, fontsize=9)
+        ax.set_facecolor("0.75")  # no data: unlike any colour of the maps
+        ax.set_xlim(extent[0], extent[1])
+        ax.set_ylim(extent[2], extent[3])
+        ax.set_aspect("equal")
+        for axis in (ax.xaxis, ax.yaxis):
+            axis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_xlabel("column", fontsize=8)
+        ax.set_ylabel("line", fontsize=8)
+        ax.tick_params(labelsize=7)
+
+    names = pm.material_names
+    ax = axes[0]
+    frame(ax, "material under the tip")
+    if names:
+        k = len(names)
+        colours = [plt.get_cmap("tab10")(i % 10) for i in range(k)]
+        im = ax.imshow(
+            np.ma.masked_less(pm.material, 0),
+            cmap=ListedColormap(colours),
+            norm=BoundaryNorm(np.arange(k + 1) - 0.5, k),
+            interpolation="nearest",
+            extent=extent,
+        )
+        bar = fig.colorbar(im, ax=ax, ticks=range(k), shrink=0.8)
+        bar.ax.set_yticklabels(names, fontsize=7)
+    else:
+        ax.text(0.5, 0.5, "no material in the truth", transform=ax.transAxes, ha="center")
+    for ax, (title, a, unit, cmap, why) in zip(axes[1:], map_panels(pm, wf, run), strict=True):
+        frame(ax, title)
+        if why is None and not np.isfinite(a).any():
+            why = "no data in any pixel"
+        if why:
+            ax.text(0.5, 0.5, why, transform=ax.transAxes, ha="center", va="center", fontsize=8)
+            continue
+        lo, hi = (0.0, 1.0) if unit == "fraction" else (None, None)
+        im = ax.imshow(
+            np.ma.masked_invalid(a),
+            cmap=cmap,
+            vmin=lo,
+            vmax=hi,
+            interpolation="nearest",
+            extent=extent,
+        )
+        bar = fig.colorbar(im, ax=ax, shrink=0.8)
+        bar.set_label(unit, fontsize=8)
+        bar.ax.tick_params(labelsize=7)
+    contrast = {h: maps.map_contrast(pm.harmonic_nm[h], pm.material, names) for h in maps.HARMONICS}
+    fig.suptitle(
+        f"maps of the scanned sample: {pm.nx} columns x {pm.ny} lines, "
+        f"{pm.pixels_mapped:,} of {pm.nx * pm.ny:,} pixels with periods (grey: no data)",
+        fontsize=10,
+    )
+    return fig, {
+        "nx": pm.nx,
+        "ny": pm.ny,
+        "pixels": pm.nx * pm.ny,
+        "pixels_mapped": pm.pixels_mapped,
+        "pixels_visited": pm.pixels_visited,
+        "periods_mapped": int(pm.periods.sum()),
+        "windows_mapped": int(pm.windows.sum()),
+        "materials": list(names),
+        "harmonic_orders": list(pm.harmonic_orders),
+        "missing_harmonics": list(pm.missing_harmonics),
+        "sources": dict(wf.source) if wf else {},
+        "auc_h6": contrast[6]["auc"],
+        "auc_h17": contrast[17]["auc"],
+        "contrast": contrast,
+    }
+
+
+def plot_maps(run: Run, wf: WindowFlags | None, path: Path) -> dict:
+    fig, info = figure_maps(run, wf)
+    _save(fig, path)
+    return info
+
+
 # --- the page --------------------------------------------------------------------------
 
 
@@ -639,6 +799,18 @@ def make_report(
     else:
         missing["hidden_units.png"] = "no modes messages with activations"
     figures["timeline.png"] = plot_timeline(run, wf, out / "timeline.png")
+    # a figure that does not apply (not a scan), apart from one whose data is missing
+    skipped: dict[str, str] = {}
+    summary: dict[str, Any] = {}
+    if maps.is_scan(run.truth):
+        info = figures["maps.png"] = plot_maps(run, wf, out / "maps.png")
+        summary["maps"] = {k: info[k] for k in ("pixels", "pixels_mapped", "auc_h6", "auc_h17")}
+    else:
+        skipped["maps.png"] = (
+            "not a scan: no truth names a pixel (pixel_x and pixel_y are -1)"
+            if run.truth
+            else "not a scan: no truth messages"
+        )
     result = {
         "file": str(path),
         "run_id": run_id,
@@ -646,6 +818,8 @@ def make_report(
         "flags": analysis or ("recorded" if wf is not None else None),
         "figures": figures,
         "missing": missing,
+        "skipped": skipped,
+        **summary,
         "out": str(out),
         "html": str(out / "index.html"),
     }
@@ -719,7 +893,73 @@ def caption(name: str, info: dict) -> str:
             "solid, the clears dashed; orange mode 2, blue mode 3) at the period whose "
             "window confirmed them."
         )
+    if name == "maps.png":
+        return maps_caption(info)
     return name
+
+
+def auc_words(c: dict, h: int) -> str:
+    """One harmonic map's AUC against the material map, in words."""
+    if c["auc"] is None:
+        return f"the {ordinal(h)}-harmonic map none (a material has no mapped pixel)"
+    side = "neither higher" if c["higher"] is None else f"{c['higher']} higher"
+    return (
+        f"the {ordinal(h)}-harmonic map {c['auc']:.3f} ({c['n1']} {c['material1']} "
+        f"against {c['n0']} {c['material0']} pixels; {side})"
+    )
+
+
+def maps_caption(info: dict) -> str:
+    names = info["materials"]
+    src = info["sources"]
+    flags = (
+        f"the share of the pixel's analysed windows ({info['windows_mapped']:,} in all) "
+        f"that the alert source flagged (mode 2: {src[2]}, mode 3: {src[3]})"
+        if src
+        else "empty: the recording has no modes messages"
+    )
+    missing = "".join(
+        f" The periods record no {ordinal(h)} harmonic (orders: "
+        f"{', '.join(map(str, info['harmonic_orders'])) or 'none'}), so its panel is empty."
+        for h in info["missing_harmonics"]
+    )
+    if len(names) >= 2:
+        c = info["contrast"]
+        auc = (
+            f" AUC against the material map (the chance that a {names[1]} pixel reads "
+            f"higher than a {names[0]} one, ties counted half): {auc_words(c[6], 6)}; "
+            f"{auc_words(c[17], 17)}."
+        )
+    else:
+        auc = " With fewer than two materials there is no AUC."
+    return (
+        f"Maps of the scanned sample, {info['nx']} columns by {info['ny']} lines (the "
+        "truth's pixel_x and pixel_y; line 0 at the top), one value a pixel, from the "
+        "periods whose start lies in the pixel's span, grey where a pixel has no data "
+        f"({info['pixels_mapped']:,} of {info['pixels']:,} pixels hold periods). Material: "
+        f"the material under the tip, from the truth ({', '.join(names) or 'none named'}). "
+        "Amplitude, 6th and 17th harmonic: the mean amplitude of u and of its 6th and 17th "
+        "harmonics over the pixel's periods, nm (periods messages). Mode 2 and mode 3 "
+        f"windows flagged: {flags}. Truth mode 2: the share of the pixel's time the truth "
+        "had mode 2 active. Drive frequency held: the truth's drive frequency, weighted by "
+        f"the time each was held in the pixel, kHz.{missing}{auc}"
+    )
+
+
+def summary_rows(r: dict) -> list[tuple[str, str]]:
+    """The summary table's rows of the maps: pixels mapped, the harmonic maps' AUCs."""
+    if "maps" not in r:
+        return []
+    s = r["maps"]
+
+    def auc(v) -> str:
+        return "none (fewer than two materials mapped)" if v is None else f"{v:.3f}"
+
+    return [
+        ("pixels mapped", f"{s['pixels_mapped']:,} of {s['pixels']:,}"),
+        ("AUC of the 6th-harmonic map", auc(s["auc_h6"])),
+        ("AUC of the 17th-harmonic map", auc(s["auc_h17"])),
+    ]
 
 
 def page(r: dict) -> str:
@@ -731,6 +971,7 @@ def page(r: dict) -> str:
             ("run", r["run_id"]),
             ("runs in the file", r["runs"]),
             ("flags", r["flags"] or "none (no modes messages; try --analyze)"),
+            *summary_rows(r),
         )
     )
     parts = []
@@ -739,7 +980,7 @@ def page(r: dict) -> str:
             f'<figure><img src="{e(name)}" alt="{e(name)}" style="max-width:100%">'
             f"<figcaption><b>{e(name)}</b>: {e(caption(name, info))}</figcaption></figure>"
         )
-    for name, why in r["missing"].items():
+    for name, why in {**r["missing"], **r.get("skipped", {})}.items():
         parts.append(f"<p>{e(name)} left out: {e(why)}</p>")
     return (
         "<!DOCTYPE html>\n<html><head><meta charset='utf-8'>"
@@ -758,9 +999,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Figures of a recorded run as PNG plus one HTML page (index.html, "
         "figures linked by relative name, captions in words): the frequency response with "
         "each analysed window's flags (forward and backward sweeps apart), orbits u vs "
-        "u-dot with forecasts, the hidden-unit map over signal time, and a timeline of "
-        "alerts beside the truth's mode activity. Prints where it wrote them as one JSON "
-        "line (out, html, figures).",
+        "u-dot with forecasts, the hidden-unit map over signal time, a timeline of "
+        "alerts beside the truth's mode activity, and for a scanned sample per-pixel maps "
+        "(material, amplitude, 6th and 17th harmonics, mode flags, truth, drive frequency). "
+        "Prints where it wrote them as one JSON line (out, html, figures).",
     )
     p.add_argument("file", help="a finished .mcap")
     p.add_argument(
