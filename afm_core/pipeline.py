@@ -11,10 +11,11 @@ data flow::
     inference ──pred, modes, alerts──▶ controllers
 
 Observers (the recorder, the Foxglove bridge) take what they are given and write no data
-key. Outside the data graph every stage beats on ``status/<stage>``, and fpga_sim answers
-``control`` (a Zenoh query, not a stream). Only ``raw`` may lose data on the way: the
-emulated FPGA drops what it cannot hand over and says so in the next chunk
-(``lossy``); every other key is delivered or its loss is counted by the consumer.
+key; a controller (``afm hold``) reads periods and sets the drive through fpga_sim's
+``drive`` queryable. Outside the data graph every stage beats on ``status/<stage>``,
+and fpga_sim answers ``control`` (a Zenoh query, not a stream). Only ``raw`` may lose
+data on the way: the emulated FPGA drops what it cannot hand over and says so in the
+next chunk (``lossy``); every other key is delivered or its loss is counted by the consumer.
 
 Pure data: importing this module starts nothing and loads neither torch nor the
 simulator.
@@ -105,7 +106,11 @@ FOXGLOVE = Stage(
     observer=True,
 )
 OBSERVERS: tuple[Stage, ...] = (RECORDER, FOXGLOVE)
-STAGES: tuple[Stage, ...] = (*CHAIN, *OBSERVERS)
+#: a closed-loop controller: reads the periods' scalars and asks fpga_sim's ``drive``
+#: queryable for a drive frequency (a query, not a stream: it writes no data key)
+HOLD = Stage("hold", "hold", "services.hold", (PERIODS, RUN_START), ())
+CONTROLLERS: tuple[Stage, ...] = (HOLD,)
+STAGES: tuple[Stage, ...] = (*CHAIN, *OBSERVERS, *CONTROLLERS)
 BY_NAME = {s.name: s for s in STAGES}
 
 

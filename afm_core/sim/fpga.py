@@ -125,12 +125,19 @@ class SweepTable:
     def __post_init__(self) -> None:
         self.active = self.rule.active_steps(self.result)
         self.score = self.rule.score(self.result)
-        tab = resample(self.orbit_nm.astype(np.float64), TABLE, axis=1).astype(np.float32)
-        self.table_nm = np.concatenate([tab, tab[:, :1]], axis=1)
+        self.table_nm = phase_table(self.orbit_nm)
 
     def steps(self) -> list[Step]:
         r = self.result
         return [Step(i, int(r.direction[i]), float(r.omega[i])) for i in range(r.n_steps)]
+
+
+def phase_table(orbit_nm: np.ndarray) -> np.ndarray:
+    """float32[S, TABLE + 1]: orbits (float[S, N] at phases j / N) resampled band-limited
+    (by FFT) onto TABLE phases, each phase-0 point repeated at the end: what a player
+    reads its step buffers from (:func:`step_signal`)."""
+    tab = resample(np.asarray(orbit_nm, dtype=np.float64), TABLE, axis=1).astype(np.float32)
+    return np.concatenate([tab, tab[:, :1]], axis=1)
 
 
 def plan_omegas(params: SimParams, plan: m.SweepPlan) -> np.ndarray:
@@ -389,6 +396,89 @@ def _ring_bytes(adc: AdcConfig, plan: m.SweepPlan, samples_per_period: float) ->
     return int((dwell + 2) * samples_per_period) * 2
 
 
+def orbit_truth(r: SweepResult, s: int, active: np.ndarray, score: np.ndarray) -> dict:
+    """The Truth fields of step ``s`` of sweep ``r``'s orbit (nm), with the rule's
+    ``active`` and ``score`` of modes 2 and 3 there."""
+    gap = r.nm_per_unit
+    return {
+        "omega": float(r.omega[s]),
+        "rms_q_nm": [float(v * gap) for v in r.rms_q[s]],
+        "ratio_q2": float(r.ratio(2)[s]),
+        "ratio_q3": float(r.ratio(3)[s]),
+        "amplitude_nm": float(r.amplitude[s] * gap),
+        "min_gap_nm": float(r.min_gap[s] * gap),
+        "indentation_nm": float(r.indentation[s] * gap),
+        "period": int(r.period[s]),
+        "mode2_active": bool(active[0]),
+        "mode3_active": bool(active[1]),
+        "score_q2": float(score[0]),
+        "score_q3": float(score[1]),
+    }
+
+
+class Digitiser:
+    """The acquisition every player shares: the run's noise (a table of Gaussian samples
+    drawn from its seed, read from an offset drawn a chunk), the ADC's range and
+    rounding, and a chunk's frame written in place and sealed."""
+
+    def __init__(self, adc: AdcConfig, params: SimParams, seed: int | None) -> None:
+        self.adc = adc
+        if adc.snr_db is None:
+            sigma = 0.0
+        else:
+            sigma = params.gap_nm / math.sqrt(2) / 10 ** (adc.snr_db / 20)
+        self.noise_rms_nm = sigma
+        self.seed = seed if seed is not None else (adc.seed or 0)
+        rng = np.random.default_rng(self.seed)
+        self.counts_per_nm = 1.0 / (adc.volts_per_lsb * adc.nm_per_volt)
+        n = adc.chunk_samples
+        # in ADC counts, so a sample is a read, an add and a rounding
+        if sigma > 0:
+            size = max(NOISE_TABLE, 2 * n)
+            self._noise = (rng.standard_normal(size) * (sigma * self.counts_per_nm)).astype(
+                np.float32
+            )
+        else:
+            self._noise = np.zeros(n, dtype=np.float32)
+        self._rng = rng
+        self._clip = (
+            np.float32(-(2 ** (adc.adc_bits - 1))),
+            np.float32(2 ** (adc.adc_bits - 1) - 1),
+        )
+        self._y_nm = params.y * params.gap_nm
+        # load the compiled kernel now, not on the clock's first chunk (~0.1 s)
+        _synth(
+            np.zeros(1, np.float32), 0, self._noise, 0, _NO_RING, 1.0, *self._clip,
+            np.empty(1, np.int16),
+        )  # fmt: skip
+
+    def counts(self, nm: np.ndarray) -> np.ndarray:
+        """float32 ADC counts of a deflection in nm."""
+        return (nm * self.counts_per_nm).astype(np.float32)
+
+    def chunk(
+        self, sig: StepSignal, at: int, ring: np.ndarray, scale: float, **header
+    ) -> tuple[m.RawChunk, bytearray]:
+        """(the RawChunk, its sealed frame) of the next chunk: ``sig`` read from position
+        ``at``, ``ring * scale`` counts added over its first samples, the noise, the
+        rounding; ``header`` the chunk's own fields (seq, times, drive)."""
+        adc = self.adc
+        n = adc.chunk_samples
+        chunk = m.RawChunk.make(
+            n_samples=n,
+            sample_rate_hz=adc.sample_rate_hz,
+            adc_bits=adc.adc_bits,
+            volts_per_lsb=adc.volts_per_lsb,
+            nm_per_volt=adc.nm_per_volt,
+            drive_amplitude_nm=self._y_nm,
+            **header,
+        )
+        buf, views = m.frame(chunk, {"samples": (n,)})
+        noise_at = int(self._rng.integers(0, self._noise.shape[0] - n + 1))
+        _synth(sig.counts, at, self._noise, noise_at, ring, scale, *self._clip, views["samples"])
+        return chunk, m.seal(buf)
+
+
 #: (key name, message, payload): what fpga_sim publishes for one chunk
 Frame = tuple[str, m.Message, bytes | bytearray]
 
@@ -424,37 +514,12 @@ class FpgaEmulator:
         self.instrument, self.run_id = instrument, run_id
         self._steps = table.steps()
         self._chunks_per_step = chunks_per_step(adc, plan)
-        params = table.result.params
-        if adc.snr_db is None:
-            sigma = 0.0
-        else:
-            sigma = params.gap_nm / math.sqrt(2) / 10 ** (adc.snr_db / 20)
-        self.noise_rms_nm = sigma
-        self.seed = seed if seed is not None else (adc.seed or 0)
-        rng = np.random.default_rng(self.seed)
-        inv_lsb = 1.0 / (adc.volts_per_lsb * adc.nm_per_volt)
-        n = adc.chunk_samples
-        # both in ADC counts, so a sample is a read, an add and a rounding
-        if sigma > 0:
-            size = max(NOISE_TABLE, 2 * n)
-            self._noise = (rng.standard_normal(size) * (sigma * inv_lsb)).astype(np.float32)
-        else:
-            self._noise = np.zeros(n, dtype=np.float32)
-        self._rng = rng
-        tab = (table.table_nm * inv_lsb).astype(np.float32)
-        self._clip = (
-            np.float32(-(2 ** (adc.adc_bits - 1))),
-            np.float32(2 ** (adc.adc_bits - 1) - 1),
-        )
+        self.adc_side = Digitiser(adc, table.result.params, seed)
+        self.seed, self.noise_rms_nm = self.adc_side.seed, self.adc_side.noise_rms_nm
+        tab = self.adc_side.counts(table.table_nm)
         fs = adc.sample_rate_hz
         f0 = table.result.f0_hz
         self._signals = [step_signal(tab[st.index], fs / (st.omega * f0)) for st in self._steps]
-        # load the compiled kernel now, not on the clock's first chunk (~0.1 s)
-        _synth(
-            self._signals[0].counts, 0, self._noise, 0, _NO_RING, 1.0, *self._clip,
-            np.empty(1, np.int16),
-        )  # fmt: skip
-        self._y_nm = params.y * params.gap_nm
         self._phase = 0.0  # drive phase at the next sample, fraction of a period
         self._at = 0  # position in the current step's buffer
         self._phase_first = 0.0  # drive phase at the step's first sample
@@ -498,10 +563,7 @@ class FpgaEmulator:
         return sig.P * self.adc.sample_rate_hz / sig.L
 
     def _truth(self, step: Step, t_ns: int) -> m.Truth:
-        r = self.table.result
         i = step.index
-        gap = r.nm_per_unit
-        active = self.table.active[i]
         truth = m.Truth.make(
             instrument=self.instrument,
             run_id=self.run_id,
@@ -513,19 +575,8 @@ class FpgaEmulator:
             first_sample=self._step_first,
             n_samples=self._chunks_per_step * self.adc.chunk_samples,
             drive_frequency_hz=self.frequency_hz(),
-            omega=step.omega,
-            rms_q_nm=[float(v * gap) for v in r.rms_q[i]],
-            ratio_q2=float(r.ratio(2)[i]),
-            ratio_q3=float(r.ratio(3)[i]),
-            amplitude_nm=float(r.amplitude[i] * gap),
-            min_gap_nm=float(r.min_gap[i] * gap),
-            indentation_nm=float(r.indentation[i] * gap),
-            period=int(r.period[i]),
-            mode2_active=bool(active[0]),
-            mode3_active=bool(active[1]),
+            **orbit_truth(self.table.result, i, self.table.active[i], self.table.score[i]),
             rule=self.table.rule.describe(),
-            score_q2=float(self.table.score[i, 0]),
-            score_q3=float(self.table.score[i, 1]),
             transient_samples=self.transient_samples(),
             settles=(t := self.ringing()) is None or t.settles,
         )
@@ -596,36 +647,26 @@ class FpgaEmulator:
             truth = self._truth(step, t_ns)
             out.append((keys.TRUTH, truth, m.encode(truth)))
             self._truth_due = False
-        n = self.adc.chunk_samples
-        fs = self.adc.sample_rate_hz
-        sig = self._signals[self._pos]
-        chunk = m.RawChunk.make(
+        ring, scale = _NO_RING, 1.0
+        if (t := self.ringing()) is not None:
+            at = self._ring_offset() + self.sample - self._step_first
+            ring, scale = t.samples[at : at + self.adc.chunk_samples], t.scale
+        chunk, payload = self.adc_side.chunk(
+            self._signals[self._pos],
+            self._at,
+            ring,
+            scale,
             instrument=self.instrument,
             run_id=self.run_id,
             seq=self.chunk,
             t_ns=t_ns,
             first_sample=self.sample,
-            n_samples=n,
-            sample_rate_hz=fs,
-            adc_bits=self.adc.adc_bits,
-            volts_per_lsb=self.adc.volts_per_lsb,
-            nm_per_volt=self.adc.nm_per_volt,
             drive_frequency_hz=self.frequency_hz(),  # exactly what is synthesised
             drive_phase_rad=self.phase,
-            drive_amplitude_nm=self._y_nm,
             sweep_step=self._step_count,
             overrun_samples=self._lost,
         )
-        buf, views = m.frame(chunk, {"samples": (n,)})
-        noise_at = int(self._rng.integers(0, self._noise.shape[0] - n + 1))
-        ring, scale = _NO_RING, 1.0
-        if (t := self.ringing()) is not None:
-            at = self._ring_offset() + self.sample - self._step_first
-            ring, scale = t.samples[at : at + n], t.scale
-        _synth(
-            sig.counts, self._at, self._noise, noise_at, ring, scale, *self._clip, views["samples"]
-        )
-        out.append((keys.RAW, chunk, m.seal(buf)))
+        out.append((keys.RAW, chunk, payload))
         self.chunk += 1
         self._lost = 0
         self._advance()

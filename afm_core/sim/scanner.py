@@ -1,0 +1,329 @@
+"""The simulated FPGA scanning a sample: raw chunks of the tip over a map of materials
+while a controller sets the drive frequency, as a pure node (time in, messages out).
+
+It plays a :class:`~afm_core.sim.scan.ScanTable` as :class:`~afm_core.sim.fpga.FpgaEmulator`
+plays a sweep, through the same :class:`~afm_core.sim.fpga.Digitiser` (noise, ADC,
+frames), at the same cost a chunk: one node's periodic buffer read circularly, and while
+a transition rings its deviation read at the ADC's samples (:func:`~afm_core.sim.scan.upsample`)
+and added. A pixel is whole chunks; the material under the tip changes where a pixel
+begins, a drive command (:meth:`ScanEmulator.set_drive`) at the next chunk's first sample.
+A Truth is published where each pixel begins (``cause: pixel``) and where a drive
+change lands within one (``drive``, ``drive_jump``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+import numpy as np
+
+from afm_core import keys
+from afm_core import messages as m
+from afm_core.pipeline import FPGA_SIM, Stage
+from afm_core.sim import scan as sc
+from afm_core.sim.fpga import (
+    _NO_RING,
+    AdcConfig,
+    Digitiser,
+    Frame,
+    cycle,
+    orbit_truth,
+    phase_table,
+    step_signal,
+)
+
+
+def chunks_per_pixel(adc: AdcConfig, spec: sc.SampleSpec) -> int:
+    """Whole chunks the tip dwells on a pixel."""
+    return max(1, math.ceil(spec.pixel_s * adc.sample_rate_hz / adc.chunk_samples))
+
+
+class ScanEmulator:
+    """Plays a scan: see the module. ``frames`` / ``skip`` / ``done`` as the sweep
+    player's, and :meth:`set_drive` for the drive command."""
+
+    STAGE: ClassVar[Stage] = FPGA_SIM
+
+    def __init__(
+        self,
+        table: sc.ScanTable,
+        adc: AdcConfig,
+        spec: sc.SampleSpec,
+        instrument: str,
+        run_id: str,
+        seed: int | None = None,
+    ) -> None:
+        self.table, self.adc, self.spec = table, adc, spec
+        self.instrument, self.run_id = instrument, run_id
+        self.map = sc.material_map(spec)
+        self._chunks_per_pixel = chunks_per_pixel(adc, spec)
+        self.adc_side = Digitiser(adc, table.sweeps[0].params, seed)
+        self.seed, self.noise_rms_nm = self.adc_side.seed, self.adc_side.noise_rms_nm
+        fs, f0 = adc.sample_rate_hz, table.f0_hz
+        counts = self.adc_side.counts(phase_table(table.orbit_nm))
+        self._signals = [
+            step_signal(counts[k], fs / (table.omega[table.grid[k]] * f0))
+            for k in range(table.n_nodes)
+        ]
+        self.sample = 0
+        self.chunk = 0
+        self.overrun_samples = 0
+        self._lost = 0
+        self._pixel = 0  # pixels begun since the run started (all frames)
+        self._left = 0  # chunks left on the current pixel (0: the next begins)
+        material = int(self.map[0, 0])
+        grid = 0
+        if spec.start_hz is not None:
+            grid = self.grid_index(spec.start_hz)
+        self._node = table.start_node(material, grid)
+        self._at = 0
+        self._phase = 0.0
+        self._pending: int | None = None  # grid index a drive command asked for
+        self._ring: sc.Ring | None = None
+        self._ring_first = 0  # sample at which the ring began
+        self._ring_offset = 0.0  # its point at that sample
+        self._ring_buf = np.zeros(adc.chunk_samples, np.int16)
+        self._state_first = 0
+        self._cause = "pixel"
+        self._truth_due = True
+        self._truth_seq = 0
+        self._state_count = 0
+        self.jumps = 0  # drive changes of more than one grid step (no transient played)
+
+    # --- the drive -------------------------------------------------------------------
+    @property
+    def grid_hz(self) -> float:
+        w = self.table.omega
+        return float((w[1] - w[0]) * self.table.f0_hz) if w.shape[0] > 1 else 0.0
+
+    @property
+    def range_hz(self) -> tuple[float, float]:
+        return (self.frequency_hz(0), self.frequency_hz(self.table.omega.shape[0] - 1))
+
+    def grid_index(self, hz: float) -> int:
+        """The grid frequency nearest ``hz``; ValueError outside the grid's range (half a
+        step's margin)."""
+        f = self.table.omega * self.table.f0_hz
+        half = 0.5 * (self.grid_hz or 1.0)
+        if not (math.isfinite(hz) and f[0] - half <= hz <= f[-1] + half):
+            raise ValueError(f"{hz:.6g} Hz: outside the scan's {f[0]:.6g}..{f[-1]:.6g} Hz")
+        return int(np.argmin(np.abs(f - hz)))
+
+    def set_drive(self, hz: float) -> tuple[float, int]:
+        """Ask for drive frequency ``hz`` from the next chunk on: (the frequency that will
+        play, the sample it plays from). ValueError outside the range."""
+        i = self.grid_index(hz)
+        self._pending = i
+        return self.frequency_hz(i), self.sample
+
+    def drive(self, req: m.DriveRequest | None) -> m.DriveReply:
+        """The drive queryable's answer: a request (None: a read) carried out at once,
+        in force from the next chunk's first sample."""
+        lo, hi = self.range_hz
+        out = {"run_id": self.run_id, "grid_hz": self.grid_hz, "range_hz": [lo, hi]}
+        if req is None:
+            i = self._pending if self._pending is not None else int(self.table.grid[self._node])
+            return m.DriveReply(
+                ok=True, drive_hz=self.frequency_hz(i), applies_at_sample=self.sample, **out
+            )
+        try:
+            hz, at = self.set_drive(req.drive_hz)
+        except ValueError as exc:
+            return m.DriveReply(ok=False, requested_hz=req.drive_hz, error=str(exc), **out)
+        return m.DriveReply(
+            ok=True, requested_hz=req.drive_hz, drive_hz=hz, applies_at_sample=at, **out
+        )
+
+    def frequency_hz(self, grid: int | None = None) -> float:
+        """The drive frequency a grid point really plays (P fs / L of its buffer), Hz;
+        the one playing now by default."""
+        if grid is None:
+            P, L = self._signals[self._node].P, self._signals[self._node].L
+        else:
+            P, L = cycle(self._spp(grid))
+        return P * self.adc.sample_rate_hz / L
+
+    def _spp(self, grid: int) -> float:
+        return self.adc.sample_rate_hz / (self.table.omega[grid] * self.table.f0_hz)
+
+    @property
+    def drive_pending(self) -> bool:
+        return self._pending is not None
+
+    # --- the raster --------------------------------------------------------------------
+    @property
+    def chunks_per_step(self) -> int:  # what a run's log says of its pace
+        return self._chunks_per_pixel
+
+    @property
+    def done(self) -> bool:
+        frames = self.spec.frames
+        return frames > 0 and self._pixel >= frames * self.map.size and self._left == 0
+
+    @property
+    def pixel(self) -> tuple[int, int]:
+        """(column, line) under the tip."""
+        return sc.raster(self.spec, max(0, self._pixel - 1))
+
+    @property
+    def node(self) -> int:
+        return self._node
+
+    @property
+    def phase(self) -> float:
+        return 2 * math.pi * self._phase
+
+    def _go(self, node: int, ring: sc.Ring | None, cause: str) -> None:
+        """Play ``node`` from the next sample, ``ring`` ringing on it."""
+        self._node = node
+        sig = self._signals[node]
+        self._at = sig.position_at(self._phase)
+        self._phase = sig.phase_at(self._at)
+        self._ring = ring if ring is not None and ring.periods > 0 else None
+        self._ring_first = self.sample
+        self._ring_offset = self._phase * sc.RING_POINTS
+        self._state_first = self.sample
+        self._cause = cause
+        self._truth_due = True
+
+    def _begin_chunk(self) -> None:
+        """What changes where this chunk begins: the drive asked for, then the pixel."""
+        t = self.table
+        if self._pending is not None:
+            j, self._pending = self._pending, None
+            i = int(t.grid[self._node])
+            if j == i + 1 or j == i - 1:
+                col = 1 if j > i else 0
+                self._go(int(t.landing[self._node, col]), t.rings.get((self._node, col)), "drive")
+            elif j != i:
+                self.jumps += 1
+                self._go(t.nearest(self._node, int(t.material[self._node]), j), None, "drive_jump")
+        if self._left == 0:
+            x, y = sc.raster(self.spec, self._pixel)
+            self._pixel += 1
+            self._left = self._chunks_per_pixel
+            mat = int(self.map[y, x])
+            if mat != int(t.material[self._node]):
+                col = 2 + mat
+                self._go(int(t.landing[self._node, col]), t.rings.get((self._node, col)), "pixel")
+            else:
+                self._state_first, self._cause, self._truth_due = self.sample, "pixel", True
+
+    def _advance(self) -> None:
+        n = self.adc.chunk_samples
+        sig = self._signals[self._node]
+        self._at = (self._at + n) % sig.L
+        self._phase = sig.phase_at(self._at)
+        self.sample += n
+        self._left -= 1
+
+    def _ring_now(self) -> tuple[np.ndarray, float]:
+        """The ring's samples over this chunk (int16, counts a unit), or none."""
+        r = self._ring
+        if r is None:
+            return _NO_RING, 1.0
+        spp = self._spp(int(self.table.grid[self._node]))
+        rate = sc.RING_POINTS / spp
+        start = self._ring_offset + (self.sample - self._ring_first) * rate
+        k = sc.upsample(r.samples, start, rate, self._ring_buf)
+        if k == 0:
+            self._ring = None
+            return _NO_RING, 1.0
+        return self._ring_buf[:k], r.scale * self.adc_side.counts_per_nm
+
+    def ring_samples(self) -> int:
+        """Samples of the current state that ring: from its first to where its
+        transient ends (all of the pixel's rest when it never settles)."""
+        r = self._ring
+        if r is None:
+            return 0
+        spp = self._spp(int(self.table.grid[self._node]))
+        end = (
+            self._ring_first
+            + (r.periods * sc.RING_POINTS - self._ring_offset) * spp / sc.RING_POINTS
+        )
+        return max(0, min(self._pixel_end(), round(end)) - self._state_first)
+
+    def _pixel_end(self) -> int:
+        return self.sample + self._left * self.adc.chunk_samples
+
+    def _truth(self, t_ns: int) -> m.Truth:
+        t, k = self.table, self._node
+        mat = int(t.material[k])
+        x, y = self.pixel
+        r = t.sweeps[mat]
+        s = int(t.step[k])
+        truth = m.Truth.make(
+            instrument=self.instrument,
+            run_id=self.run_id,
+            seq=self._truth_seq,
+            t_ns=t_ns,
+            step=self._state_count,
+            direction=int(r.direction[s]),
+            repeat=(self._pixel - 1) // self.map.size,
+            first_sample=self._state_first,
+            n_samples=max(1, self._pixel_end() - self._state_first),
+            drive_frequency_hz=self.frequency_hz(),
+            **orbit_truth(r, s, t.active[k], t.score[k]),
+            rule=t.rule.describe(),
+            transient_samples=self.ring_samples(),
+            settles=self._ring is None or self._ring.settles,
+            cause=self._cause,
+            pixel_x=x,
+            pixel_y=y,
+            material=t.materials[mat].name,
+        )
+        self._truth_seq += 1
+        self._state_count += 1
+        return truth
+
+    def skip(self, chunks: int) -> None:
+        """An overrun: ``chunks`` chunks taken and never handed over (the tip goes on
+        scanning and the drive on changing)."""
+        for _ in range(chunks):
+            if self.done:
+                return
+            self._begin_chunk()
+            self._lost += self.adc.chunk_samples
+            self.overrun_samples += self.adc.chunk_samples
+            self._advance()
+
+    def frames(self, t_ns: int) -> list[Frame]:
+        """The messages of the next chunk: a Truth where a state begins, the RawChunk."""
+        if self.done:
+            return []
+        self._begin_chunk()
+        out: list[Frame] = []
+        if self._truth_due:
+            truth = self._truth(t_ns)
+            out.append((keys.TRUTH, truth, m.encode(truth)))
+            self._truth_due = False
+        ring, scale = self._ring_now()
+        chunk, payload = self.adc_side.chunk(
+            self._signals[self._node],
+            self._at,
+            ring,
+            scale,
+            instrument=self.instrument,
+            run_id=self.run_id,
+            seq=self.chunk,
+            t_ns=t_ns,
+            first_sample=self.sample,
+            drive_frequency_hz=self.frequency_hz(),
+            drive_phase_rad=self.phase,
+            sweep_step=self._state_count - 1,
+            overrun_samples=self._lost,
+        )
+        out.append((keys.RAW, chunk, payload))
+        self.chunk += 1
+        self._lost = 0
+        self._advance()
+        return out
+
+    def step(self, t_ns: int) -> list[tuple[str, m.Message, dict[str, np.ndarray] | None]]:
+        """:meth:`frames` with each raw chunk's samples as an array (tests, offline use)."""
+        return [
+            (name, msg, m.decode(payload).arrays if name == keys.RAW else None)
+            for name, msg, payload in self.frames(t_ns)
+        ]
