@@ -223,6 +223,15 @@ class HoldNode(Node):
         except m.MessageError as exc:
             self.reject(exc.reason, exc.detail)
             return []
+        before = self.runs.run
+        if not self.runs.admit(d.msg.run_id, d.msg.seq):
+            return self.reject("other_run", f"periods of run {d.msg.run_id!r}")
+        self._run = self.runs.run
+        if before is not None and self.runs.run != before:  # a new run: read the drive again
+            self.counters["runs"] += 1
+            self.doing, self._goal, self._climb = "reading", None, []
+            if self.asked is None:
+                self.want = math.nan
         if self.asked is not None or self.want is not None or self.doing == "reading":
             return []
         a = d.arrays

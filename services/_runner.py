@@ -51,13 +51,16 @@ class RejectLog:
             self.log.warning("rejected %s (%s, #%d): %s", self.what, reason, n, detail)
 
 
-def add_transport_args(p: argparse.ArgumentParser, hub: bool = False) -> None:
+def add_transport_args(
+    p: argparse.ArgumentParser, hub: bool = False, mode_flags: tuple[str, ...] = ("-m", "--mode")
+) -> None:
     """The shared flags. ``hub``: this service listens on the default endpoint (the
-    instrument side); the others connect to it."""
+    instrument side); the others connect to it. ``mode_flags``: how Zenoh's mode is
+    spelt (``afm hold``'s --mode is the cantilever mode it holds)."""
     g = p.add_argument_group("zenoh")
     g.add_argument(
-        "-m",
-        "--mode",
+        *mode_flags,
+        dest="mode",
         choices=["peer", "client"],
         default="peer",
         help="peer (default: an embedded peer network, no router) or client "

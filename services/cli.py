@@ -72,6 +72,10 @@ SERVICES = {
     "featurizer": ("services.featurizer", "ring-buffer featurizer: periods and windows"),
     "inference": ("services.inference", "QRNN inference: forecasts, mode flags, alerts"),
     "alerts": ("services.alerts", "print mode alerts, a line each (a controller's view)"),
+    "hold": (
+        "services.hold",
+        "keep mode 2 (or 3) active while a sample is scanned: sets the drive frequency",
+    ),
     "foxglove": (
         "services.foxglove",
         "serve the live instrument to the Foxglove app (WebSocket, ws://localhost:8765)",

@@ -34,8 +34,12 @@ from afm_core.sim.fpga import (
     build_table,
     build_work,
     check_sweep,
+    plan_omegas,
+    transient_tolerance_nm,
 )
 from afm_core.sim.params import SimParams, preset
+from afm_core.sim.scan import SampleSpec, ScanTable, build_scan, check_scan, scan_work
+from afm_core.sim.scanner import ScanEmulator
 from afm_core.sim.truth import rule as truth_rule
 from afm_core.transport import Session, TransportConfig
 from services._runner import (
@@ -106,6 +110,15 @@ class FpgaSimSettings(BaseModel):
             "from its first sample"
         ),
     ] = True
+    scan: Annotated[
+        bool,
+        Field(
+            description="Scan the sample (--sample-*) instead of playing the sweep: the "
+            "sweep's start, stop and step are the frequencies the drive may be set to "
+            "(afm/<instrument>/drive), its dwell and repeats unused"
+        ),
+    ] = False
+    sample: SampleSpec = SampleSpec()
     max_sweep_mib: Annotated[
         float,
         Field(
@@ -118,12 +131,25 @@ class FpgaSimSettings(BaseModel):
 
     @model_validator(mode="after")
     def _playable(self) -> FpgaSimSettings:
-        check_sweep(self.sim, self.adc, self.sweep, self.sweep_budget, self.transients)
+        check_playable(self)
         return self
 
     @property
     def sweep_budget(self) -> int:
         return int(self.max_sweep_mib * (1 << 20))
+
+
+def check_playable(settings: FpgaSimSettings) -> int:
+    """Refuse, before anything is computed, what this instrument cannot play (ValueError
+    naming the field); the progress units computing it will count."""
+    s = settings
+    if not s.scan:
+        check_sweep(s.sim, s.adc, s.sweep, s.sweep_budget, s.transients)
+        return build_work(s.sim, s.sweep, s.transients)
+    n = check_sweep(s.sim, s.adc, s.sweep.model_copy(update={"direction": "forward"}),
+                    s.sweep_budget)  # fmt: skip
+    check_scan(s.sample, n, s.sweep_budget)
+    return scan_work(n, len(s.sample.materials))
 
 
 class Pacer:
@@ -157,18 +183,34 @@ def compute_table(
     settings: FpgaSimSettings,
     quiet: bool = False,
     progress: Callable[[int], None] | None = None,
-) -> SweepTable:
-    """The steady orbits of the settings' sweep and their transients (a progress bar on
+) -> SweepTable | ScanTable:
+    """The steady orbits of the settings' sweep and their transients, or with ``scan``
+    the sample's orbits and transitions (a progress bar on
     stderr unless ``quiet``, or ``progress`` called with 1 after every step's orbit and
     transient); ValueError if some frequency has none (NaN orbits, whose Truth would end
     the service at its first tick). The transients use both cores: nothing plays while a
     sweep is computed (a run is refused until it is in force)."""
-    total = build_work(settings.sim, settings.sweep, settings.transients)
+    total = check_playable(settings)
+    progress = progress or progress_bars(quiet)("orbits and transients", total)
+    if settings.scan:
+        scan = build_scan(
+            settings.sim,
+            plan_omegas(settings.sim, settings.sweep),
+            settings.sample,
+            transient_tolerance_nm(settings.adc),
+            settings.adc.orbit_points,
+            progress=progress,
+            rule=truth_rule(settings.truth),
+            workers=2,
+        )
+        if not np.isfinite(scan.orbit_nm).all():
+            raise ValueError("no steady orbit at some of its frequencies")
+        return scan
     table = build_table(
         settings.sim,
         settings.sweep,
         settings.adc.orbit_points,
-        progress=progress or progress_bars(quiet)("orbits and transients", total),
+        progress=progress,
         rule=truth_rule(settings.truth),
         adc=settings.adc if settings.transients else None,
         workers=2,
@@ -189,7 +231,7 @@ class SweepJob:
     def __init__(self, settings: FpgaSimSettings, steps: int) -> None:
         self.settings, self.steps = settings, steps
         self.computed = 0
-        self.table: SweepTable | None = None
+        self.table: SweepTable | ScanTable | None = None
         self.error: str | None = None
         self._cancel = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sweep-orbits", daemon=True)
@@ -229,9 +271,9 @@ class Command:
     (and its caller gets the reply) or the caller gives up first (and the loop never
     carries it out): a command is never applied after its caller was told it failed."""
 
-    def __init__(self, req: m.ControlRequest) -> None:
-        self.req = req
-        self.reply: m.ControlReply | None = None
+    def __init__(self, req: m.ControlRequest | m.DriveRequest | None, drive: bool = False) -> None:
+        self.req, self.drive = req, drive
+        self.reply: m.ControlReply | m.DriveReply | None = None
         self.answered = threading.Event()
         self._lock = threading.Lock()
         self._state = "queued"
@@ -251,7 +293,7 @@ class Command:
         """The caller's, on timeout: True if the loop had not taken it (it never will)."""
         return self._move("abandoned")
 
-    def answer(self, reply: m.ControlReply) -> None:
+    def answer(self, reply: m.ControlReply | m.DriveReply) -> None:
         self.reply = reply
         self.answered.set()
 
@@ -264,7 +306,7 @@ class FpgaSim:
         settings: FpgaSimSettings,
         session: Session,
         pacer: Pacer,
-        table: SweepTable,
+        table: SweepTable | ScanTable,
         quiet: bool = True,
     ) -> None:
         self.settings, self.session, self.pacer = settings, session, pacer
@@ -284,7 +326,7 @@ class FpgaSim:
         )
         self.run_start: m.RunStart | None = None
         self._runs = 0
-        self.emu: FpgaEmulator | None = None
+        self.emu: FpgaEmulator | ScanEmulator | None = None
         self.run_id = ""
         self.state = "idle"
         self._commands: queue.Queue[Command] = queue.Queue()
@@ -292,6 +334,7 @@ class FpgaSim:
         self.sweep_error: str | None = None  # why the last accepted sweep is not in force
         session.queryable(keys.key(inst, keys.CONTROL), self._on_query)
         session.queryable(keys.key(inst, keys.STATE), self._on_state)
+        session.queryable(keys.key(inst, keys.DRIVE), self._on_drive)
 
     # --- control -------------------------------------------------------------------
     #: the longest a caller waits for the loop (which answers within a chunk); a command
@@ -305,15 +348,49 @@ class FpgaSim:
         except Exception as exc:
             self.counters["control_rejected"] += 1
             return self._reply(False, f"bad request: {exc}").model_dump_json().encode()
-        cmd = Command(req)
+        return self._through_loop(Command(req), lambda error: self._reply(False, error))
+
+    def _through_loop(self, cmd: Command, refused: Callable[[str], BaseModel]) -> bytes:
+        """Zenoh's thread: hand ``cmd`` to the loop, wait for its answer (``refused``
+        makes the reply of one the loop did not take in time)."""
         self._commands.put(cmd)
         if not cmd.answered.wait(self.ANSWER_S) and cmd.abandon():
             self.counters["control_unanswered"] += 1
             error = f"not carried out: the service did not take it within {self.ANSWER_S} s"
-            return self._reply(False, error).model_dump_json().encode()
+            return refused(error).model_dump_json().encode()
         cmd.answered.wait()  # taken: its reply is a moment away
         assert cmd.reply is not None
         return cmd.reply.model_dump_json().encode()
+
+    def _on_drive(self, payload: bytes) -> bytes:
+        """Zenoh's thread: a drive request (none: a read), carried out by the loop at
+        once and in force from the next chunk."""
+        req: m.DriveRequest | None = None
+        if payload:
+            try:
+                req = m.DriveRequest.model_validate_json(payload)
+            except Exception as exc:
+                self.counters["drive_rejected"] += 1
+                log.warning("drive request refused: %s", str(exc).splitlines()[0])
+                reply = m.DriveReply(ok=False, run_id=self.run_id, error=f"bad request: {exc}")
+                return reply.model_dump_json().encode()
+        return self._through_loop(
+            Command(req, drive=True),
+            lambda error: m.DriveReply(ok=False, run_id=self.run_id, error=error),
+        )
+
+    def _drive(self, req: m.DriveRequest | None) -> m.DriveReply:
+        """The loop's: set (or read) the drive of the running scan."""
+        self.counters["drive_reads" if req is None else "drive_requests"] += 1
+        emu = self.emu
+        if not isinstance(emu, ScanEmulator) or self.state != "running":
+            why = "no sample is scanned (fpga_sim --scan)" if not self.settings.scan else (
+                "no run: start one first")  # fmt: skip
+            return m.DriveReply(ok=False, run_id=self.run_id, error=why)
+        reply = emu.drive(req)
+        if not reply.ok:
+            self.counters["drive_refused"] += 1
+        return reply
 
     def _on_state(self, payload: bytes) -> bytes:
         """Zenoh's thread: the state, read only (whatever the query carries)."""
@@ -370,14 +447,12 @@ class FpgaSim:
             return self._reply(False, "stop the run before changing the sweep")
         settings = self.settings.model_copy(update={"sweep": req.sweep})
         try:
-            steps = check_sweep(
-                settings.sim, settings.adc, req.sweep, settings.sweep_budget, settings.transients
-            )
+            work = check_playable(settings)
         except ValueError as exc:
             return self._reply(False, f"sweep refused: {exc}")
         self.sweep_error = None
-        self.job = SweepJob(settings, build_work(settings.sim, req.sweep, settings.transients))
-        log.info("sweep accepted: computing %d steps' orbits and transients", steps)
+        self.job = SweepJob(settings, work)
+        log.info("sweep accepted: computing %d orbits and transients", work)
         return self._reply(True)
 
     def poll_job(self) -> None:
@@ -411,7 +486,10 @@ class FpgaSim:
         self.run_id = time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
         seed = secrets.randbits(63) if s.adc.seed is None else s.adc.seed + self._runs
         self._runs += 1
-        self.emu = FpgaEmulator(self.table, s.adc, s.sweep, s.instrument, self.run_id, seed)
+        if isinstance(self.table, ScanTable):
+            self.emu = ScanEmulator(self.table, s.adc, s.sample, s.instrument, self.run_id, seed)
+        else:
+            self.emu = FpgaEmulator(self.table, s.adc, s.sweep, s.instrument, self.run_id, seed)
         config = json.loads(s.model_dump_json())
         config["adc"]["seed"] = seed  # this run's noise, reproducible from its record
 
@@ -430,12 +508,13 @@ class FpgaSim:
         self.state = "running"
         self.pacer.restart()
         self.counters["runs"] += 1
-        log.info(
-            "run %s started: %d steps, %d chunks a step",
-            self.run_id,
-            self.table.result.n_steps,
-            self.emu.chunks_per_step,
-        )
+        if isinstance(self.emu, ScanEmulator):
+            nx, ny = s.sample.pixels
+            what = f"a {nx} x {ny} scan of {', '.join(m.name for m in s.sample.materials)}"
+        else:
+            what = f"{self.table.result.n_steps} steps"
+        log.info("run %s started: %s, %d chunks a step", self.run_id, what,
+                 self.emu.chunks_per_step)  # fmt: skip
 
     def stop_run(self, status: str, reason: str) -> None:
         if self.emu is None:
@@ -529,7 +608,7 @@ class FpgaSim:
             try:
                 cmd = self._commands.get_nowait()
                 if cmd.take():
-                    cmd.answer(self._handle(cmd.req))
+                    cmd.answer(self._drive(cmd.req) if cmd.drive else self._handle(cmd.req))
             except queue.Empty:
                 self.poll_job()
             if self.state == "running":
@@ -601,10 +680,7 @@ ORBITS = SERVICE + ".orbits"
 
 def main(settings: FpgaSimSettings, transport: TransportConfig, quiet: bool = False) -> int:
     stopper = Stopper()
-    check_sweep(
-        settings.sim, settings.adc, settings.sweep, settings.sweep_budget, settings.transients
-    )
-    steps = build_work(settings.sim, settings.sweep, settings.transients)
+    steps = check_playable(settings)
     done = [0]
     bar = progress_bars(quiet)("orbits and transients", steps)
 
