@@ -21,8 +21,10 @@ Measured (JSON; the key names are kept so that runs compare over time):
   scored frame, from the first sample on the new material to the first with the mode
   active again (0 when it stays active); ``not_reacquired``: boundaries after which it
   was not active before the next;
-- ``map_contrast``: the AUC of the 6th-harmonic map's pixels against the material map,
-  with and without the controller.
+- ``map_contrast``: how well the 6th-harmonic map's pixels tell the two materials apart,
+  with and without the controller: max(AUC, 1 - AUC) of the pixel values against the
+  material map (``map_contrast_*.h6_auc`` is the AUC itself, above 0.5 where the second
+  material reads higher).
 """
 
 from __future__ import annotations
@@ -59,6 +61,12 @@ class ScanRun:
     orders: list[int]
     counters: dict[str, int] = field(default_factory=dict)
     seconds: float = 0.0
+
+
+def scan_work_of(grid: tuple[float, float, float] = GRID_HZ, materials: int = 2) -> int:
+    """The progress units :func:`scan_table` counts for ``grid``."""
+    f0 = preset("dataset1").f0_hz
+    return sc.scan_work(len(sweep_omegas(grid[0] / f0, grid[1] / f0, grid[2] / f0)), materials)
 
 
 def scan_table(
@@ -306,20 +314,25 @@ def bench_hold(
             float(np.mean(px.active_fraction >= 0.5)), 3
         )
         out[f"mode_active_time_fraction_{name}"] = round(float(px.active_fraction.mean()), 3)
-        q = np.percentile(times, [50, 95]) if times else [np.nan, np.nan]
+        q = [round(float(v), 2) for v in np.percentile(times, [50, 95])] if times else [None] * 2
         out[f"reacquire_after_boundary_ms_{name}"] = {
-            "p50": round(float(q[0]), 2),
-            "p95": round(float(q[1]), 2),
+            "p50": q[0],
+            "p95": q[1],
             "boundaries": len(times) + missed,
             "not_reacquired": missed,
         }
-        out[f"map_contrast_{name}"] = {"h6_auc": round(_auc(h6, px.material), 3)}
+        auc = _auc(h6, px.material)
+        out[f"map_contrast_{name}"] = {
+            "h6_auc": None if np.isnan(auc) else round(auc, 3),
+            # how well the map tells the materials apart, whichever reads higher
+            "h6_separation": None if np.isnan(auc) else round(max(auc, 1 - auc), 3),
+        }
         out[f"counters_{name}"] = run.counters
         out[f"loop_s_{name}"] = round(run.seconds, 1)
     out["reacquire_after_boundary_ms"] = out["reacquire_after_boundary_ms_hold"]
     out["map_contrast"] = {
-        "hold": out["map_contrast_hold"]["h6_auc"],
-        "open": out["map_contrast_open"]["h6_auc"],
+        "hold": out["map_contrast_hold"]["h6_separation"],
+        "open": out["map_contrast_open"]["h6_separation"],
     }
     h, o = out["fraction_pixels_mode_active_hold"], out["fraction_pixels_mode_active_open"]
     out["targets"] = {

@@ -13,7 +13,7 @@ from services.commands import group
 def add(sub) -> None:
     """``afm bench`` and its subcommands, on the top-level subparsers ``sub``."""
     bench_sub = group(sub, "bench", "benchmarks, printed as JSON")
-    for add_bench in (_add_sim, _add_stream, _add_pipeline, _add_model, _add_record):
+    for add_bench in (_add_sim, _add_stream, _add_pipeline, _add_model, _add_record, _add_hold):
         add_bench(bench_sub)
 
 
@@ -178,5 +178,66 @@ def _cmd_bench_record(args: argparse.Namespace) -> int:
     from replay.bench import bench_record
 
     out = bench_record(seconds=args.seconds, chunk=args.chunk, directory=args.dir)
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def _add_hold(bench_sub) -> None:
+    """``afm bench hold``."""
+    bh = bench_sub.add_parser(
+        "hold",
+        help="the hold controller on a two-material sample against a fixed drive frequency",
+        description="Scan a two-material sample (stiff 11 GPa, soft 2 GPa) twice in one "
+        "process on the sample clock: with afm hold's controller closing the loop (its "
+        "requests in force from the next chunk) and at the fixed frequency best for the "
+        "first material; the second frame is scored against the truth. Prints the "
+        "fraction of pixels with the mode active (and the best any fixed frequency "
+        "does), the time to re-acquire after each boundary, and the 6th-harmonic map's "
+        "contrast (AUC against the materials). The sample's orbits and transitions take "
+        "about 15 s to compute.",
+    )
+    bh.add_argument("--mode", type=int, choices=(2, 3), default=2, help="(default: 2)")
+    bh.add_argument(
+        "--pixels", type=int, nargs=2, default=(16, 4), metavar=("COLUMNS", "LINES"),
+        help="the raster (default: 16 4)",
+    )  # fmt: skip
+    bh.add_argument(
+        "--pixel-ms", type=float, default=4.0, help="dwell a pixel, ms (default: %(default)s)"
+    )
+    bh.add_argument(
+        "--pattern",
+        choices=("halves", "stripes", "disc"),
+        default="halves",
+        help="the map (default: %(default)s)",
+    )
+    bh.add_argument(
+        "--snr-db", type=float, default=40.0, help="noise, dB (40: 1 %%; default: %(default)s)"
+    )
+    bh.add_argument(
+        "--latency-chunks",
+        type=int,
+        default=0,
+        help="chunks a request waits before it is answered, beyond the one it is in force "
+        "after (a slower loop; default: %(default)s)",
+    )
+    bh.add_argument("--seed", type=int, default=0, help="noise seed (default: %(default)s)")
+    bh.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    bh.set_defaults(func=_cmd_bench_hold)
+
+
+def _cmd_bench_hold(args: argparse.Namespace) -> int:
+    from services._sim_args import progress_bars
+    from services.bench_hold import bench_hold, scan_work_of
+
+    out = bench_hold(
+        mode=args.mode,
+        pixels=tuple(args.pixels),
+        pixel_s=args.pixel_ms / 1e3,
+        snr_db=args.snr_db,
+        pattern=args.pattern,
+        latency_chunks=args.latency_chunks,
+        seed=args.seed,
+        progress=progress_bars(args.quiet)("orbits and transitions", scan_work_of()),
+    )
     print(json.dumps(out, indent=2))
     return 0
