@@ -87,6 +87,15 @@ class HoldConfig(BaseModel):
             lt=1,
         ),
     ] = 0.6
+    jump_fraction: Annotated[
+        float,
+        Field(
+            description="Climbing: an amplitude change of more than this fraction between "
+            "two steps (a grid step changes it by 1-2 %%) is the material changing, and "
+            "the search for r's peak begins again from there",
+            gt=0,
+        ),
+    ] = 0.06
     steady_fraction: Annotated[
         float,
         Field(
@@ -327,6 +336,13 @@ class HoldNode(Node):
                 self._climb_from_floor()
                 self._goal = max(goal, self.floor_hz)
                 self.doing = "approach"
+                return
+            if prev is not None and abs(meas.amplitude_nm - prev.amplitude_nm) > (
+                c.jump_fraction * prev.amplitude_nm
+            ):  # not the step: the sample changed under the tip; its peak lies ahead
+                self.counters["climb_restarts"] += 1
+                self._climb = [meas]
+                self._ask(meas.drive_hz + self.grid_hz)
                 return
             below = 0
             for x in reversed(self._climb):
