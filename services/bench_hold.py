@@ -46,8 +46,9 @@ from afm_core.sim.scanner import ScanEmulator
 from afm_core.sim.sweep import sweep_omegas
 from services.bench import machine
 
-#: the bench's grid: below the stiff material's hysteresis to above the soft one's band
-GRID_HZ = (165_000.0, 177_600.0, 332.0)
+#: the bench's grid: the sample's default, below both materials' hysteresis to above the
+#: soft one's band
+GRID_HZ = sc.SampleSpec().grid_hz
 
 
 @dataclass

@@ -113,9 +113,9 @@ class FpgaSimSettings(BaseModel):
     scan: Annotated[
         bool,
         Field(
-            description="Scan the sample (--sample-*) instead of playing the sweep: the "
-            "sweep's start, stop and step are the frequencies the drive may be set to "
-            "(afm/<instrument>/drive), its dwell and repeats unused"
+            description="Scan the sample (--sample-*) instead of playing the sweep: the drive "
+            "is set on afm/<instrument>/drive to a frequency of the sample's grid "
+            "(--sample-grid-hz; none: the sweep's start, stop and step)"
         ),
     ] = False
     sample: SampleSpec = SampleSpec()
@@ -139,6 +139,16 @@ class FpgaSimSettings(BaseModel):
         return int(self.max_sweep_mib * (1 << 20))
 
 
+def scan_plan(settings: FpgaSimSettings) -> m.SweepPlan:
+    """The frequencies a scan's drive may be set to, as a one-way sweep plan (the
+    sample's grid, else the sweep's start, stop and step)."""
+    grid = settings.sample.grid_hz
+    update: dict = {"direction": "forward"}
+    if grid is not None:
+        update |= {"start_hz": grid[0], "stop_hz": grid[1], "step_hz": grid[2]}
+    return settings.sweep.model_copy(update=update)
+
+
 def check_playable(settings: FpgaSimSettings) -> int:
     """Refuse, before anything is computed, what this instrument cannot play (ValueError
     naming the field); the progress units computing it will count."""
@@ -146,8 +156,7 @@ def check_playable(settings: FpgaSimSettings) -> int:
     if not s.scan:
         check_sweep(s.sim, s.adc, s.sweep, s.sweep_budget, s.transients)
         return build_work(s.sim, s.sweep, s.transients)
-    n = check_sweep(s.sim, s.adc, s.sweep.model_copy(update={"direction": "forward"}),
-                    s.sweep_budget)  # fmt: skip
+    n = check_sweep(s.sim, s.adc, scan_plan(s), s.sweep_budget)
     check_scan(s.sample, n, s.sweep_budget)
     return scan_work(n, len(s.sample.materials))
 
@@ -195,7 +204,7 @@ def compute_table(
     if settings.scan:
         scan = build_scan(
             settings.sim,
-            plan_omegas(settings.sim, settings.sweep),
+            plan_omegas(settings.sim, scan_plan(settings)),
             settings.sample,
             transient_tolerance_nm(settings.adc),
             settings.adc.orbit_points,

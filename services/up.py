@@ -155,9 +155,13 @@ def service(args: argparse.Namespace, stage: Stage, *flags: str) -> list[str]:
     """A stage's command line: its process (``stage.module``), how it joins the network
     (plain: peers on loopback, the ``hub`` stage listening on ``--port``; ``--secure``:
     clients of the router over TLS), then ``flags``, the instrument and the log level."""
+    # afm hold's --mode is the cantilever's: its Zenoh mode is -z; secured, it is operator
+    zmode = "-z" if stage is pipeline.HOLD else "-m"
     if args.secure:
         endpoint, cfg = secure_client(args)
-        join = ["-m", "client", "-e", endpoint, "-c", cfg]
+        if stage is pipeline.HOLD:
+            cfg = str(SecureDir(Path(args.secure)).client_config("operator"))
+        join = [zmode, "client", "-e", endpoint, "-c", cfg]
     else:
         join = ["-l" if stage.hub else "-e", f"tcp/127.0.0.1:{args.port}"]
     common = ["--shm-mib", str(args.shm_mib), "-i", args.instrument, "--log-level", args.log_level]
@@ -177,11 +181,14 @@ def stage_flags(args: argparse.Namespace) -> dict[str, list[str]]:
     fpga = ["--pace", args.pace, "-q", "--preset", args.preset]
     if args.y is not None:
         fpga += ["--y", str(args.y)]
+    if args.scan or args.hold:
+        fpga += ["--scan"]
     return {
         pipeline.FPGA_SIM.name: fpga,
         pipeline.INFERENCE.name: ["--model", args.model] if args.model else [],
         pipeline.RECORDER.name: ["--out", args.record or "", "--raw", args.record_raw],
         pipeline.FOXGLOVE.name: ["--port", str(args.foxglove_port)],
+        pipeline.HOLD.name: ["--mode", str(args.hold)] if args.hold else [],
     }
 
 
@@ -195,6 +202,8 @@ def wanted(args: argparse.Namespace) -> list[Stage]:
         log.warning("no shipped model in this installation: inference not started (--model)")
     if args.record:
         stages.append(pipeline.RECORDER)
+    if args.hold:
+        stages.append(pipeline.HOLD)
     if args.foxglove:
         stages.append(pipeline.FOXGLOVE)
     return stages
@@ -292,11 +301,13 @@ class StatusLine:
         """One line of at most about 100 columns: the drive frequency and the sample rate
         against its target with the share overrun at the source; the featurizer's windows
         a second and the share lost on the way; the share of windows inference analysed
-        and its latency; the mode states; the recorder; bad input and restarts when any.
+        and its latency; the mode states; afm hold's state; the recorder; bad input and
+        restarts when any.
         Shares are of the run so far (a rate of one second flickers)."""
         with self.lock:
-            f, z, i, r = (
-                self.latest.get(n) for n in ("fpga_sim", "featurizer", "inference", "recorder")
+            f, z, i, r, h = (
+                self.latest.get(n)
+                for n in ("fpga_sim", "featurizer", "inference", "recorder", "hold")
             )
         parts: list[str] = []
         if f is None:
@@ -323,6 +334,8 @@ class StatusLine:
             analysed = c.get("windows_analysed", 0) / max(c.get("windows_in", 0), 1)
             parts.append(f"anl {100 * analysed:.0f}% p99 {g.get('latency_p99_ms', 0):.0f}ms")
             parts.append(" ".join(_mode_state(i, mode) for mode in (2, 3)))
+        if h is not None:  # afm hold: what it does (holding, climbing) and how often it held
+            parts.append(f"hold {h.state.split(' ')[0]} x{h.counters.get('holds', 0)}")
         if r is not None:  # a recorder that cannot write must not look healthy
             c = r.counters
             dropped = c.get("dropped_buffer_full", 0) + c.get("dropped_write_error", 0)
@@ -542,6 +555,21 @@ def build_parser() -> argparse.ArgumentParser:
         default=TransportConfig().shm_pool_mib,
         metavar="MIB",
         help="each service's Zenoh shared-memory pool, MiB; 0: off (default: %(default)s)",
+    )
+    p.add_argument(
+        "--scan",
+        action="store_true",
+        help="fpga_sim scans its default sample (a stiff and a soft material, halves; "
+        "fpga-sim --help: --sample-*) instead of sweeping; the drive is set on "
+        "afm/<instrument>/drive",
+    )
+    p.add_argument(
+        "--hold",
+        type=int,
+        choices=(2, 3),
+        metavar="MODE",
+        help="also run afm hold --mode MODE, keeping that mode active while the sample is "
+        "scanned (implies --scan; secured, it joins as operator)",
     )
     p.add_argument("--model", metavar="PATH", help="inference model (default: the shipped one)")
     p.add_argument("--no-inference", action="store_true", help="do not start inference")

@@ -128,6 +128,21 @@ class SampleSpec(BaseModel):
         float | None,
         Field(description="Drive frequency at the start, Hz (null: the grid's lowest)", gt=0),
     ] = None
+    grid_hz: Annotated[
+        tuple[float, float, float] | None,
+        Field(
+            description="The frequencies the drive may be set to: lowest, highest, step, Hz "
+            "(null: the sweep's start, stop and step). The default spans both default "
+            "materials' bands from below their hysteresis"
+        ),
+    ] = (165_000.0, 177_600.0, 332.0)
+
+    @field_validator("grid_hz")
+    @classmethod
+    def _grid(cls, v: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
+        if v is not None and not (0 < v[0] < v[1] and 0 < v[2] <= v[1] - v[0]):
+            raise ValueError(f"{v}: give lowest < highest and a step above 0 that fits")
+        return v
 
     @field_validator("pixels")
     @classmethod

@@ -15,7 +15,7 @@ from tests.integration.test_stream import free_endpoint, start, stop
 
 #: the grid: below both materials' hysteresis (one orbit below ~167 kHz) to above the
 #: soft material's band (175.0-175.3 kHz)
-GRID = ["--start-hz", "165996", "--stop-hz", "175624", "--step-hz", "332"]
+GRID = ["--sample-grid-hz", "165996", "175624", "332"]
 PIXEL_S = 8.0
 
 
