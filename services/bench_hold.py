@@ -256,6 +256,39 @@ def first_material_frequency(table: sc.ScanTable, mode: int) -> int:
     return best_start + (best - 1) // 2
 
 
+def emulator_cost(table: sc.ScanTable, adc: AdcConfig, spec: sc.SampleSpec, n: int = 64) -> dict:
+    """The scanning emulator's time a chunk on this thread, on the first material, the
+    drive stepped every other chunk up and down 16 grid steps (every step rings),
+    against the 1.05 ms a chunk lasts at 250 MS/s; two passes over the same steps (a
+    ring the emulator did not read at the ADC's samples when it was made is read the
+    first time it plays, once), and the construction (which reads the climbs' rings)."""
+    one = spec.model_copy(
+        update={"frames": 0, "pattern": "image", "image": ["0"], "pixels": (1, 1)}
+    )
+    t0 = time.perf_counter()
+    emu = ScanEmulator(table, adc, one, "bench", "b", 0)  # one material: the steps alone
+    built = time.perf_counter() - t0
+    emu.frames(0)
+    lo, step = emu.range_hz[0], emu.grid_hz
+    walk = [lo + step * (k if k <= 16 else 32 - k) for k in range(32)]
+    out: dict = {}
+    for name in ("first_pass", "second_pass"):
+        t = time.perf_counter()
+        for k in range(n):
+            if k % 2 == 0:
+                emu.set_drive(walk[(k // 2) % len(walk)])
+            emu.frames(0)
+        per = (time.perf_counter() - t) / n
+        out[f"ms_per_chunk_{name}"] = round(1e3 * per, 3)
+        out[f"ratio_to_realtime_{name}"] = round(adc.chunk_samples / adc.sample_rate_hz / per, 2)
+    out["drive_steps_a_pass"] = n // 2
+    out["construction_s"] = round(built, 2)
+    out["rings_read_at_construction_mib"] = round(
+        sum(r.nbytes for r in emu._cache.values()) / 2**20, 1
+    )
+    return out
+
+
 def _auc(values: np.ndarray, labels: np.ndarray) -> float:
     from replay.maps import map_auc
 
@@ -291,6 +324,7 @@ def bench_hold(
     }
     out: dict = {
         "benchmark": "hold",
+        "emulator": emulator_cost(table, adc, spec),
         "machine": machine(),
         "mode": mode,
         "sample": {

@@ -14,6 +14,7 @@ change lands within one (``drive``, ``drive_jump``).
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from typing import ClassVar
 
 import numpy as np
@@ -81,9 +82,13 @@ class ScanEmulator:
         self._phase = 0.0
         self._pending: int | None = None  # grid index a drive command asked for
         self._ring: sc.Ring | None = None
+        self._ring_adc = _NO_RING  # the ring at this node's ADC samples, from phase 0
         self._ring_first = 0  # sample at which the ring began
-        self._ring_offset = 0.0  # its point at that sample
-        self._ring_buf = np.zeros(adc.chunk_samples, np.int16)
+        self._ring_at = 0  # the ring's sample at that sample (the phase it began at)
+        #: rings read at the ADC's samples, by transition, newest last (LRU, bounded)
+        self._cache: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+        self._cache_bytes = 0
+        self._prewarm()
         self._state_first = 0
         self._cause = "pixel"
         self._truth_due = True
@@ -174,15 +179,58 @@ class ScanEmulator:
     def phase(self) -> float:
         return 2 * math.pi * self._phase
 
-    def _go(self, node: int, ring: sc.Ring | None, cause: str) -> None:
-        """Play ``node`` from the next sample, ``ring`` ringing on it."""
+    #: the most the rings read at the ADC's samples may hold, bytes
+    CACHE_BYTES = 192 << 20
+
+    def _adc_ring(self, key: tuple[int, int], ring: sc.Ring, node: int) -> np.ndarray:
+        """``ring`` at ``node``'s ADC samples from phase 0 (int16, its scale): read once
+        a transition and kept (a chunk then adds a slice of it, as the sweep player
+        does; reading 250 points a period at every sample costs 0.5-0.9 ms a chunk)."""
+        got = self._cache.get(key)
+        if got is not None:
+            self._cache.move_to_end(key)
+            return got
+        rate = sc.RING_POINTS / self._spp(int(self.table.grid[node]))
+        out = np.empty(int((ring.samples.shape[0] - 1) / rate) + 1, np.int16)
+        out = out[: sc.upsample(ring.samples, 0.0, rate, out)]
+        self._cache[key] = out
+        self._cache_bytes += out.nbytes
+        while self._cache_bytes > self.CACHE_BYTES and len(self._cache) > 1:
+            self._cache_bytes -= self._cache.popitem(last=False)[1].nbytes
+        return out
+
+    def _prewarm(self) -> None:
+        """Read the rings a climb plays (one grid step up), then those of a change of
+        material, at the ADC's samples before the clock starts, as far as the cache
+        holds them (0.3 s for the default sample's 133 steps up): a climb through
+        transitions read on the clock ran at 0.4-0.7x real time, one read (2.5 ms) a
+        step."""
+        t = self.table
+        order = sorted(t.rings, key=lambda key: (key[1] != 1, key[1] == 0, key))
+        for key in order:
+            ring = t.rings[key]
+            if ring.periods == 0:
+                continue
+            node = int(t.landing[key])
+            rate = sc.RING_POINTS / self._spp(int(t.grid[node]))
+            need = 2 * (int((ring.samples.shape[0] - 1) / rate) + 1)
+            if self._cache_bytes + need > self.CACHE_BYTES:
+                break
+            self._adc_ring(key, ring, node)
+
+    def _go(
+        self, node: int, ring: sc.Ring | None, cause: str, key: tuple[int, int] | None = None
+    ) -> None:
+        """Play ``node`` from the next sample, ``ring`` (transition ``key``) ringing on it."""
         self._node = node
         sig = self._signals[node]
         self._at = sig.position_at(self._phase)
         self._phase = sig.phase_at(self._at)
         self._ring = ring if ring is not None and ring.periods > 0 else None
         self._ring_first = self.sample
-        self._ring_offset = self._phase * sc.RING_POINTS
+        if self._ring is not None and key is not None:
+            self._ring_adc = self._adc_ring(key, self._ring, node)
+            self._ring_at = round(self._phase * sig.L / sig.P)  # the sample nearest its phase
         self._state_first = self.sample
         self._cause = cause
         self._truth_due = True
@@ -194,8 +242,8 @@ class ScanEmulator:
             j, self._pending = self._pending, None
             i = int(t.grid[self._node])
             if j == i + 1 or j == i - 1:
-                col = 1 if j > i else 0
-                self._go(int(t.landing[self._node, col]), t.rings.get((self._node, col)), "drive")
+                key = (self._node, 1 if j > i else 0)
+                self._go(int(t.landing[key]), t.rings.get(key), "drive", key)
             elif j != i:
                 self.jumps += 1
                 self._go(t.nearest(self._node, int(t.material[self._node]), j), None, "drive_jump")
@@ -205,8 +253,8 @@ class ScanEmulator:
             self._left = self._chunks_per_pixel
             mat = int(self.map[y, x])
             if mat != int(t.material[self._node]):
-                col = 2 + mat
-                self._go(int(t.landing[self._node, col]), t.rings.get((self._node, col)), "pixel")
+                key = (self._node, 2 + mat)
+                self._go(int(t.landing[key]), t.rings.get(key), "pixel", key)
             else:
                 self._state_first, self._cause, self._truth_due = self.sample, "pixel", True
 
@@ -223,14 +271,12 @@ class ScanEmulator:
         r = self._ring
         if r is None:
             return _NO_RING, 1.0
-        spp = self._spp(int(self.table.grid[self._node]))
-        rate = sc.RING_POINTS / spp
-        start = self._ring_offset + (self.sample - self._ring_first) * rate
-        k = sc.upsample(r.samples, start, rate, self._ring_buf)
-        if k == 0:
+        a = self._ring_at + self.sample - self._ring_first
+        seg = self._ring_adc[a : a + self.adc.chunk_samples]
+        if seg.shape[0] == 0:
             self._ring = None
             return _NO_RING, 1.0
-        return self._ring_buf[:k], r.scale * self.adc_side.counts_per_nm
+        return seg, r.scale * self.adc_side.counts_per_nm
 
     def ring_samples(self) -> int:
         """Samples of the current state that ring: from its first to where its
@@ -238,12 +284,8 @@ class ScanEmulator:
         r = self._ring
         if r is None:
             return 0
-        spp = self._spp(int(self.table.grid[self._node]))
-        end = (
-            self._ring_first
-            + (r.periods * sc.RING_POINTS - self._ring_offset) * spp / sc.RING_POINTS
-        )
-        return max(0, min(self._pixel_end(), round(end)) - self._state_first)
+        end = self._ring_first + self._ring_adc.shape[0] - self._ring_at
+        return max(0, min(self._pixel_end(), end) - self._state_first)
 
     def _pixel_end(self) -> int:
         return self.sample + self._left * self.adc.chunk_samples
