@@ -304,8 +304,10 @@ def bench_hold(
     latency_chunks: int = 0,
     seed: int = 0,
     progress=None,
+    figure_path: str | None = None,
 ) -> dict:
-    """The two scans and the control (see the module); 40 dB SNR is 1 % noise."""
+    """The two scans and the control (see the module); 40 dB SNR is 1 % noise;
+    ``figure_path``: also draw :func:`figure` there."""
     spec = sc.SampleSpec(pixels=pixels, pixel_s=pixel_s, frames=2, pattern=pattern)
     adc = AdcConfig(snr_db=snr_db, seed=seed)
     t0 = time.perf_counter()
@@ -369,9 +371,67 @@ def bench_hold(
         "hold": out["map_contrast_hold"]["h6_separation"],
         "open": out["map_contrast_open"]["h6_separation"],
     }
+    if figure_path:
+        out["figure"] = figure(table, runs, mode, figure_path)
     h, o = out["fraction_pixels_mode_active_hold"], out["fraction_pixels_mode_active_open"]
     out["targets"] = {
         "fraction_hold_at_least_0.9": h >= 0.9,
         "hold_at_least_open_plus_0.3": h >= o + 0.3,
     }
     return out
+
+
+def figure(table: sc.ScanTable, runs: dict[str, ScanRun], mode: int, path: str) -> str:
+    """The bench's figure: (top) every material's orbits over the grid, the mode's
+    harmonic over the fundamental on each branch, filled where the truth has the mode
+    active; (bottom) the drive frequency over the scored frame with the controller and
+    fixed, the material under the tip shaded and the truth's activity marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = {2: 6, 3: 17}[mode]
+    f = table.omega[table.grid] * table.f0_hz / 1e3
+    spec = np.fft.rfft(table.orbit_nm.astype(np.float64), axis=1)
+    r = np.abs(spec[:, n]) / np.abs(spec[:, 1])
+    amp = np.ptp(table.orbit_nm, axis=1) / 2
+    fig, (a0, a1) = plt.subplots(2, 1, figsize=(9, 7.5), constrained_layout=True)
+    colours = ("tab:blue", "tab:orange", "tab:green", "tab:red")
+    G = table.omega.shape[0]
+    for mi, mt in enumerate(table.materials):
+        c = colours[mi % len(colours)]
+        cells = [table.nodes_at(mi, g) for g in range(G)]
+        upper = np.array([cs[np.argmax(amp[cs])] for cs in cells])
+        lower = np.array([cs[np.argmin(amp[cs])] for cs in cells])
+        for label, k, style in (("upper", upper, "-"), ("lower", lower, ":")):
+            a0.semilogy(f[k], r[k], style, color=c, label=f"{mt.name}, {label} branch")
+            act = k[table.active[k, mode - 2]]
+            a0.semilogy(f[act], r[act], "o", color=c, ms=5)
+    a0.set_xlabel("drive frequency, kHz")
+    a0.set_ylabel(f"|U{n}| / |U1|")
+    a0.set_title(f"orbits of the sample (dots: mode {mode} active by the truth)")
+    a0.legend(fontsize=8)
+    for name, run in runs.items():
+        t = run.truths
+        size = int(np.prod(run.spec.pixels))
+        starts = [i for i, x in enumerate(t) if x.cause == "pixel"]
+        first = starts[size] if len(starts) > size else 0
+        xs = np.array([x.first_sample for x in t[first:]]) / run.fs * 1e3
+        ys = np.array([x.drive_frequency_hz for x in t[first:]]) / 1e3
+        act = np.array([getattr(x, f"mode{mode}_active") for x in t[first:]])
+        style = "-" if name == "hold" else "--"
+        a1.step(xs, ys, style, where="post", label=f"{name}: drive", lw=1.2)
+        a1.plot(xs[act], ys[act], ".", ms=4, label=f"{name}: mode {mode} active")
+        if name == "hold":
+            names = [m_.name for m_ in run.spec.materials]
+            for x in t[first:]:
+                if x.cause == "pixel" and names.index(x.material) == 1:
+                    a = x.first_sample / run.fs * 1e3
+                    a1.axvspan(a, a + x.n_samples / run.fs * 1e3, color="0.9", lw=0)
+    a1.set_xlabel("time since the run began, ms: the scored frame (grey: the second material)")
+    a1.set_ylabel("drive frequency, kHz")
+    a1.legend(fontsize=8, loc="lower right")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

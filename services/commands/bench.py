@@ -221,6 +221,11 @@ def _add_hold(bench_sub) -> None:
         "after (a slower loop; default: %(default)s)",
     )
     bh.add_argument("--seed", type=int, default=0, help="noise seed (default: %(default)s)")
+    bh.add_argument(
+        "--figure",
+        metavar="PNG",
+        help="also draw the sample's bands and both drive traces (docs/hold.png)",
+    )
     bh.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     bh.set_defaults(func=_cmd_bench_hold)
 
@@ -238,6 +243,7 @@ def _cmd_bench_hold(args: argparse.Namespace) -> int:
         latency_chunks=args.latency_chunks,
         seed=args.seed,
         progress=progress_bars(args.quiet)("orbits and transitions", scan_work_of()),
+        figure_path=args.figure,
     )
     print(json.dumps(out, indent=2))
     return 0
