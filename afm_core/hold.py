@@ -17,8 +17,9 @@ What it does (its ``state`` and counters say which, on ``status/hold``):
 
 - **climb**: from the range's floor (below the hysteresis, where one orbit exists) one
   grid step up a measurement, the side that keeps the tapping branch. It stops where r
-  passed its peak (``past_peak`` measurements below the best: it steps back down to the
-  best, which keeps the branch), where the amplitude fell (a step past the branch's end:
+  passed its peak (``past_peak`` measurements below the best, the best at least
+  ``peak_gain`` times the climb's lowest r: it steps back down to the best, which keeps
+  the branch), where the amplitude fell (a step past the branch's end:
   ``fall_fraction`` of the last step's; it jumps back to the floor and climbs to
   ``margin_steps`` below the best), at a frequency where it held before and r is back
   (``known``), or at the top of the range (it holds at the best);
@@ -75,6 +76,14 @@ class HoldConfig(BaseModel):
     past_peak: Annotated[
         int, Field(description="Climbing: measurements below the best r that end it", ge=1)
     ] = 2
+    peak_gain: Annotated[
+        float,
+        Field(
+            description="Climbing: a peak counts only where r is this many times the lowest "
+            "r of the climb (below, r is the noise floor's: 17th harmonics of a few pm)",
+            gt=1,
+        ),
+    ] = 3.0
     margin_steps: Annotated[
         int, Field(description="Grid steps below a branch's end it holds at", ge=0)
     ] = 2
@@ -349,6 +358,9 @@ class HoldNode(Node):
                 if x is best:
                     break
                 below += 1
+            floor = min(x.ratio for x in self._climb)
+            if below >= c.past_peak and best.ratio < c.peak_gain * floor:
+                below = 0  # a wiggle of the noise floor, not a peak: climb on
             if below >= c.past_peak or self._at_top():
                 self.counters["peaks" if below >= c.past_peak else "tops"] += 1
                 self.doing, self._goal = "walk", best.drive_hz
