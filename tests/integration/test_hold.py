@@ -68,3 +68,72 @@ def test_hold_acquires_mode_2_and_reacquires_it_after_the_boundary():
     c = status.counters
     assert c.get("lost", 0) >= 1 and c.get("holds", 0) >= 2, f"hold's counters: {c}"
     assert status.gauges.get("known_1_hz"), f"two held frequencies expected: {status.gauges}"
+
+
+def test_the_drive_is_answered_at_once_and_in_force_from_the_next_chunk():
+    """fpga_sim --scan's drive queryable through Zenoh: a read, a request (the next
+    chunk plays it, and a truth says so), and requests it refuses (malformed, out of
+    range, NaN), each answered, counted, and changing nothing."""
+    ep = free_endpoint()
+    fpga = start(
+        [
+            sys.executable, "-m", "services.fpga_sim", "-l", ep, "-q", "--log-level", "INFO",
+            "--scan", "--sample-grid-hz", "165000", "167000", "500", "--sample-pixels", "4", "1",
+            "--sample-pixel-s", "0.05", "--snr-db", "40",
+        ]
+    )  # fmt: skip
+    tap = Tap(ep, keys.TRUTH, keys.RAW, f"{keys.STATUS}/fpga_sim", latest_only=(keys.RAW,))
+    drive = keys.key(keys.DEFAULT_INSTRUMENT, keys.DRIVE)
+
+    def ask(payload: bytes) -> m.DriveReply:
+        (raw,) = tap.session.query(drive, payload, timeout=5.0)
+        return m.DriveReply.model_validate_json(raw)
+
+    try:
+        assert poll(lambda: tap.count(keys.RAW) > 0, timeout=90), (
+            f"no raw chunk within 90 s: {log_of(fpga)[-1500:]}"
+        )
+        read = ask(b"")
+        assert read.ok and abs(read.grid_hz - 500) < 1e-6, read
+        assert abs(read.range_hz[0] - 165000) < 1 and abs(read.range_hz[1] - 167000) < 2, read
+        want = read.range_hz[0] + read.grid_hz  # one grid step: played with its transient
+        reply = ask(m.DriveRequest(drive_hz=want + 40).model_dump_json().encode())
+        assert reply.ok and reply.requested_hz == want + 40, reply
+        assert abs(reply.drive_hz - want) < 1.0, f"the nearest grid frequency: {reply}"
+        refused = {
+            "malformed": ask(b'{"drive_hz": "fast"}'),
+            "out of range": ask(b'{"drive_hz": 190000}'),
+            "nan": ask(b'{"drive_hz": NaN}'),
+            "unknown field": ask(b'{"drive_hz": 166000, "power": 9}'),
+        }
+        for what, r in refused.items():
+            assert not r.ok and r.error, f"{what}: {r}"
+        assert "165000..167000" in refused["out of range"].error, refused["out of range"]
+
+        def played() -> list[m.Truth]:
+            return [
+                d.msg
+                for d in tap.messages(keys.TRUTH)
+                if d.msg.first_sample >= reply.applies_at_sample
+            ]
+
+        assert poll(lambda: any(t.cause == "drive" for t in played()), timeout=10), (
+            f"no drive truth from sample {reply.applies_at_sample}: "
+            f"{[(t.cause, t.first_sample) for t in played()][:10]}"
+        )
+        first = next(t for t in played() if t.cause == "drive")
+        # in force from the first sample of the chunk after the reply, ringing
+        assert first.first_sample == reply.applies_at_sample
+        assert first.transient_samples > 0, first
+        assert abs(first.drive_frequency_hz - reply.drive_hz) < 1e-6
+        assert poll(
+            lambda: (
+                (s := tap.status("fpga_sim")) is not None
+                and s.counters.get("drive_rejected", 0) >= 3
+                and s.counters.get("drive_refused", 0) >= 1
+            ),
+            timeout=5,
+        ), f"counters: {tap.status('fpga_sim').counters}"
+    finally:
+        stop(fpga)
+        tap.close()
