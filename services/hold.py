@@ -22,7 +22,7 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.hold import HoldConfig, HoldNode
 from afm_core.pipeline import HOLD
-from afm_core.transport import Session, TransportConfig
+from afm_core.transport import QueryError, Session, TransportConfig
 from services._node import Receiver
 from services._runner import (
     RejectLog,
@@ -40,10 +40,14 @@ QUERY_S = 3.0
 
 
 def ask_drive(session: Session, instrument: str, hz: float) -> m.DriveReply | None:
-    """One drive query (nan: a read); None when nothing answered in time, or the answer
-    was not a DriveReply."""
+    """One drive query (nan: a read); None when nothing answered in time (Zenoh's
+    timeout included), or the answer was not a DriveReply."""
     payload = b"" if math.isnan(hz) else m.DriveRequest(drive_hz=hz).model_dump_json().encode()
-    replies = session.query(keys.key(instrument, keys.DRIVE), payload, timeout=QUERY_S)
+    try:
+        replies = session.query(keys.key(instrument, keys.DRIVE), payload, timeout=QUERY_S)
+    except QueryError as exc:  # a timeout, or the queryable's error: asked again
+        log.debug("drive query: %s", exc)
+        return None
     for raw in replies:
         try:
             return m.DriveReply.model_validate_json(raw)
