@@ -209,8 +209,8 @@ class HoldNode(Node):
         self.grid_hz = reply.grid_hz
         self.drive_hz, self.applies_at = reply.drive_hz, reply.applies_at_sample
         self._reset_measure()
-        if asked is not None and math.isnan(asked):
-            self._climb_from_floor()
+        if (asked is not None and math.isnan(asked)) or self.doing == "reading":
+            self._climb_from_floor()  # a read, or a new run began while it was asked
         else:
             self.counters["drive_set"] += 1
 
@@ -239,8 +239,7 @@ class HoldNode(Node):
         try:
             d = m.decode(payload, expect=m.PeriodScalars)
         except m.MessageError as exc:
-            self.reject(exc.reason, exc.detail)
-            return []
+            return self.reject(exc.reason, str(exc))
         before = self.runs.run
         if not self.runs.admit(d.msg.run_id, d.msg.seq):
             return self.reject("other_run", f"periods of run {d.msg.run_id!r}")

@@ -416,6 +416,10 @@ def orbit_truth(r: SweepResult, s: int, active: np.ndarray, score: np.ndarray) -
     }
 
 
+#: (buffer, its position, ring, scale, first sample, end): what one part of a chunk plays
+Segment = tuple[StepSignal, int, np.ndarray, float, int, int]
+
+
 class Digitiser:
     """The acquisition every player shares: the run's noise (a table of Gaussian samples
     drawn from its seed, read from an offset drawn a chunk), the ADC's range and
@@ -456,12 +460,12 @@ class Digitiser:
         """float32 ADC counts of a deflection in nm."""
         return (nm * self.counts_per_nm).astype(np.float32)
 
-    def chunk(
-        self, sig: StepSignal, at: int, ring: np.ndarray, scale: float, **header
-    ) -> tuple[m.RawChunk, bytearray]:
-        """(the RawChunk, its sealed frame) of the next chunk: ``sig`` read from position
-        ``at``, ``ring * scale`` counts added over its first samples, the noise, the
-        rounding; ``header`` the chunk's own fields (seq, times, drive)."""
+    def chunk(self, segments: list[Segment], **header) -> tuple[m.RawChunk, bytearray]:
+        """(the RawChunk, its sealed frame) of the next chunk: each segment (sig, at,
+        ring, scale, start, stop) writes samples start .. stop, ``sig`` read from
+        position ``at`` and ``ring * scale`` counts added over its first samples, with
+        the noise and the rounding; ``header`` the chunk's own fields (seq, times,
+        drive)."""
         adc = self.adc
         n = adc.chunk_samples
         chunk = m.RawChunk.make(
@@ -475,7 +479,9 @@ class Digitiser:
         )
         buf, views = m.frame(chunk, {"samples": (n,)})
         noise_at = int(self._rng.integers(0, self._noise.shape[0] - n + 1))
-        _synth(sig.counts, at, self._noise, noise_at, ring, scale, *self._clip, views["samples"])
+        out = views["samples"]
+        for sig, at, ring, scale, a, b in segments:
+            _synth(sig.counts, at, self._noise, noise_at + a, ring, scale, *self._clip, out[a:b])
         return chunk, m.seal(buf)
 
 
@@ -651,11 +657,9 @@ class FpgaEmulator:
         if (t := self.ringing()) is not None:
             at = self._ring_offset() + self.sample - self._step_first
             ring, scale = t.samples[at : at + self.adc.chunk_samples], t.scale
+        n = self.adc.chunk_samples
         chunk, payload = self.adc_side.chunk(
-            self._signals[self._pos],
-            self._at,
-            ring,
-            scale,
+            [(self._signals[self._pos], self._at, ring, scale, 0, n)],
             instrument=self.instrument,
             run_id=self.run_id,
             seq=self.chunk,

@@ -173,7 +173,7 @@ def material_map(spec: SampleSpec) -> np.ndarray:
         rows = spec.image
         if len(rows) != ny or any(len(r) != nx for r in rows):
             raise ValueError(f"image: {ny} lines of {nx} digits wanted (pixels = {nx}, {ny})")
-        if any(not c.isdigit() for r in rows for c in r):
+        if any(c not in "0123456789" for r in rows for c in r):
             raise ValueError("image: digits only, one a pixel (the material's index)")
         out = np.array([[int(c) for c in r] for r in rows], dtype=np.int8)
     if out.max() >= len(spec.materials):

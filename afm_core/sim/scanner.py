@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
+from dataclasses import dataclass
 from typing import ClassVar
 
+import numba as nb
 import numpy as np
 
 from afm_core import keys
@@ -33,6 +35,23 @@ from afm_core.sim.fpga import (
     phase_table,
     step_signal,
 )
+
+
+@dataclass(frozen=True)
+class _Playing:
+    """A transient playing: ``adc[i] * scale`` counts at sample ``first + i``."""
+
+    adc: np.ndarray  # int16
+    first: int
+    scale: float
+    settles: bool
+
+
+@nb.njit(cache=True, nogil=True)
+def _accumulate(out, ring, scale):
+    """out += ring * scale (float32; rings that overlap)."""
+    for i in range(out.shape[0]):
+        out[i] += np.float32(ring[i]) * scale
 
 
 def chunks_per_pixel(adc: AdcConfig, spec: sc.SampleSpec) -> int:
@@ -81,10 +100,7 @@ class ScanEmulator:
         self._at = 0
         self._phase = 0.0
         self._pending: int | None = None  # grid index a drive command asked for
-        self._ring: sc.Ring | None = None
-        self._ring_adc = _NO_RING  # the ring at this node's ADC samples, from phase 0
-        self._ring_first = 0  # sample at which the ring began
-        self._ring_at = 0  # the ring's sample at that sample (the phase it began at)
+        self._rings: list[_Playing] = []  # the transients playing, summed
         #: rings read at the ADC's samples, by transition, newest last (LRU, bounded)
         self._cache: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
         self._cache_bytes = 0
@@ -218,73 +234,108 @@ class ScanEmulator:
                 break
             self._adc_ring(key, ring, node)
 
-    def _go(
-        self, node: int, ring: sc.Ring | None, cause: str, key: tuple[int, int] | None = None
-    ) -> None:
-        """Play ``node`` from the next sample, ``ring`` (transition ``key``) ringing on it."""
+    def _ring_of(self, key: tuple[int, int] | None, node: int, first: int) -> None:
+        """Add transition ``key``'s ring (onto ``node``), its sample 0 at ``first``; the
+        rings already playing go on (their sum is the motion's deviation, to first
+        order: so a change made while the last still rings is continuous)."""
+        ring = self.table.rings.get(key) if key is not None else None
+        if ring is None or ring.periods == 0:
+            return
+        adc = self._adc_ring(key, ring, node)
+        self._rings.append(_Playing(adc, first, ring.scale * self.adc_side.counts_per_nm,
+                                    ring.settles))  # fmt: skip
+
+    def _go(self, node: int, cause: str, at_sample: int, phase: float) -> None:
+        """Play ``node`` from sample ``at_sample``, where the drive phase is ``phase``."""
         self._node = node
         sig = self._signals[node]
-        self._at = sig.position_at(self._phase)
+        self._at = sig.position_at(phase)
         self._phase = sig.phase_at(self._at)
-        self._ring = ring if ring is not None and ring.periods > 0 else None
-        self._ring_first = self.sample
-        if self._ring is not None and key is not None:
-            self._ring_adc = self._adc_ring(key, self._ring, node)
-            self._ring_at = round(self._phase * sig.L / sig.P)  # the sample nearest its phase
-        self._state_first = self.sample
+        self._state_first = at_sample
         self._cause = cause
         self._truth_due = True
 
-    def _begin_chunk(self) -> None:
-        """What changes where this chunk begins: the drive asked for, then the pixel."""
+    def _begin_chunk(self) -> tuple[int, int, tuple[int, int]] | None:
+        """What changes in this chunk: a drive asked for, at its first sample (its ring
+        read from the phase reached, as the sweep player does); then, where a pixel
+        begins, the material, at the chunk's first drive-period start (its ring was
+        integrated from phase 0, and the tip must not meet the new material before its
+        ring says so). Returns the material change, (samples into the chunk, node,
+        transition), for the caller to play; the drive's is in force."""
         t = self.table
         if self._pending is not None:
             j, self._pending = self._pending, None
             i = int(t.grid[self._node])
             if j == i + 1 or j == i - 1:
                 key = (self._node, 1 if j > i else 0)
-                self._go(int(t.landing[key]), t.rings.get(key), "drive", key)
+                self._go(int(t.landing[key]), "drive", self.sample, self._phase)
+                sig = self._signals[self._node]
+                self._ring_of(key, self._node, self.sample - round(self._phase * sig.L / sig.P))
             elif j != i:
                 self.jumps += 1
-                self._go(t.nearest(self._node, int(t.material[self._node]), j), None, "drive_jump")
-        if self._left == 0:
-            x, y = sc.raster(self.spec, self._pixel)
-            self._pixel += 1
-            self._left = self._chunks_per_pixel
-            mat = int(self.map[y, x])
-            if mat != int(t.material[self._node]):
-                key = (self._node, 2 + mat)
-                self._go(int(t.landing[key]), t.rings.get(key), "pixel", key)
-            else:
-                self._state_first, self._cause, self._truth_due = self.sample, "pixel", True
+                near = t.nearest(self._node, int(t.material[self._node]), j)
+                self._go(near, "drive_jump", self.sample, self._phase)
+        if self._left != 0:
+            return None
+        x, y = sc.raster(self.spec, self._pixel)
+        self._pixel += 1
+        self._left = self._chunks_per_pixel
+        mat = int(self.map[y, x])
+        if mat == int(t.material[self._node]):
+            self._state_first, self._cause, self._truth_due = self.sample, "pixel", True
+            return None
+        spp = self._spp(int(t.grid[self._node]))
+        k = 0 if self._phase == 0 else math.ceil((1.0 - self._phase) * spp)
+        if k >= self.adc.chunk_samples:  # a chunk shorter than a period: at its start
+            k = 0
+        key = (self._node, 2 + mat)
+        return k, int(t.landing[key]), key
 
-    def _advance(self) -> None:
-        n = self.adc.chunk_samples
+    def _change_material(self, k: int, node: int, key: tuple[int, int]) -> None:
+        """The material change of :meth:`_begin_chunk`, ``k`` samples into the chunk."""
+        old = self._signals[self._node]
+        phase = old.phase_at((self._at + k) % old.L)
+        self._go(node, "pixel", self.sample + k, phase)
+        self._ring_of(key, node, self.sample + k)
+
+    def _advance(self, played: int) -> None:
+        """The chunk is over; ``played`` of its samples were the current node's."""
         sig = self._signals[self._node]
-        self._at = (self._at + n) % sig.L
+        self._at = (self._at + played) % sig.L
         self._phase = sig.phase_at(self._at)
-        self.sample += n
+        self.sample += self.adc.chunk_samples
         self._left -= 1
+        self._rings = [r for r in self._rings if r.first + r.adc.shape[0] > self.sample]
 
-    def _ring_now(self) -> tuple[np.ndarray, float]:
-        """The ring's samples over this chunk (int16, counts a unit), or none."""
-        r = self._ring
-        if r is None:
+    def _ring_over(self, start: int, n: int) -> tuple[np.ndarray, float]:
+        """The rings' deviation over samples start .. start + n (the first len(ring) of
+        them; counts = ring * scale), or none."""
+        parts = []
+        for r in self._rings:
+            a = start - r.first
+            seg = r.adc[max(a, 0) : max(a + n, 0)]
+            if seg.shape[0]:
+                parts.append((max(-a, 0), seg, r.scale))
+        if not parts:
             return _NO_RING, 1.0
-        a = self._ring_at + self.sample - self._ring_first
-        seg = self._ring_adc[a : a + self.adc.chunk_samples]
-        if seg.shape[0] == 0:
-            self._ring = None
-            return _NO_RING, 1.0
-        return seg, r.scale * self.adc_side.counts_per_nm
+        if len(parts) == 1 and parts[0][0] == 0:
+            return parts[0][1], parts[0][2]
+        out = np.zeros(max(o + seg.shape[0] for o, seg, _ in parts), np.float32)
+        for o, seg, scale in parts:
+            _accumulate(out[o : o + seg.shape[0]], seg, np.float32(scale))
+        return out, 1.0
+
+    @property
+    def ringing(self) -> bool:
+        """Whether a transient plays (one or more)."""
+        return bool(self._rings)
 
     def ring_samples(self) -> int:
-        """Samples of the current state that ring: from its first to where its
-        transient ends (all of the pixel's rest when it never settles)."""
-        r = self._ring
-        if r is None:
+        """Samples of the current state that ring: from its first to where the last of
+        its transients ends (all of the pixel's rest when one never settles)."""
+        if not self._rings:
             return 0
-        end = self._ring_first + self._ring_adc.shape[0] - self._ring_at
+        end = max(r.first + r.adc.shape[0] for r in self._rings)
         return max(0, min(self._pixel_end(), end) - self._state_first)
 
     def _pixel_end(self) -> int:
@@ -310,7 +361,7 @@ class ScanEmulator:
             **orbit_truth(r, s, t.active[k], t.score[k]),
             rule=t.rule.describe(),
             transient_samples=self.ring_samples(),
-            settles=self._ring is None or self._ring.settles,
+            settles=all(r.settles for r in self._rings),
             cause=self._cause,
             pixel_x=x,
             pixel_y=y,
@@ -326,41 +377,54 @@ class ScanEmulator:
         for _ in range(chunks):
             if self.done:
                 return
-            self._begin_chunk()
+            change = self._begin_chunk()
+            played = self.adc.chunk_samples
+            if change is not None:
+                self._change_material(*change)
+                played -= change[0]
             self._lost += self.adc.chunk_samples
             self.overrun_samples += self.adc.chunk_samples
-            self._advance()
+            self._advance(played)
 
     def frames(self, t_ns: int) -> list[Frame]:
         """The messages of the next chunk: a Truth where a state begins, the RawChunk."""
         if self.done:
             return []
-        self._begin_chunk()
+        n = self.adc.chunk_samples
+        change = self._begin_chunk()
+        phase = self.phase  # the chunk's drive phase at its first sample
+        segments = []
+        start = 0
+        if change is not None:
+            k = change[0]
+            if k > 0:
+                ring, scale = self._ring_over(self.sample, k)
+                segments.append((self._signals[self._node], self._at, ring, scale, 0, k))
+            self._change_material(*change)
+            start = k
+        ring, scale = self._ring_over(self.sample + start, n - start)
+        segments.append((self._signals[self._node], self._at, ring, scale, start, n))
         out: list[Frame] = []
         if self._truth_due:
             truth = self._truth(t_ns)
             out.append((keys.TRUTH, truth, m.encode(truth)))
             self._truth_due = False
-        ring, scale = self._ring_now()
         chunk, payload = self.adc_side.chunk(
-            self._signals[self._node],
-            self._at,
-            ring,
-            scale,
+            segments,
             instrument=self.instrument,
             run_id=self.run_id,
             seq=self.chunk,
             t_ns=t_ns,
             first_sample=self.sample,
             drive_frequency_hz=self.frequency_hz(),
-            drive_phase_rad=self.phase,
+            drive_phase_rad=phase,
             sweep_step=self._state_count - 1,
             overrun_samples=self._lost,
         )
         out.append((keys.RAW, chunk, payload))
         self.chunk += 1
         self._lost = 0
-        self._advance()
+        self._advance(n - start)
         return out
 
     def step(self, t_ns: int) -> list[tuple[str, m.Message, dict[str, np.ndarray] | None]]:

@@ -146,12 +146,6 @@ def test_an_image_that_does_not_fit_is_refused_by_name(image, pixels, words) -> 
         sc.SampleSpec(pattern="image", image=image, pixels=pixels)
 
 
-@pytest.mark.xfail(
-    reason="scan.py material_map checks str.isdigit(), which accepts Unicode digits "
-    "such as '²'; int() then fails with 'invalid literal for int()' instead of the "
-    "'digits only' message (isdecimal/ASCII 0-9 would name the problem)",
-    strict=True,
-)
 def test_an_image_with_a_superscript_digit_is_refused_as_not_a_digit() -> None:
     with pytest.raises(ValueError, match="digits only"):
         sc.SampleSpec(pattern="image", image=["0\u00b2", "10"], pixels=(2, 2))
@@ -341,8 +335,10 @@ def test_a_pixel_truth_begins_every_pixel_in_raster_order(table) -> None:
             x, y = sc.raster(spec, p)
             assert (truth.pixel_x, truth.pixel_y) == (x, y)
             assert truth.material == spec.materials[mp[y, x]].name
-            assert truth.first_sample == raw.first_sample
-            assert truth.n_samples == 2 * n
+            # a change of material lands where the chunk's first drive period begins
+            spp = FS / raw.drive_frequency_hz
+            assert 0 <= truth.first_sample - raw.first_sample <= spp
+            assert truth.first_sample + truth.n_samples == raw.first_sample + 2 * n
             assert truth.repeat == p // 6
             assert truth.drive_frequency_hz == raw.drive_frequency_hz
             truths.append(truth)
@@ -452,7 +448,8 @@ def test_skip_is_an_overrun_that_goes_on_scanning(table) -> None:
     truths, raw, _ = chunk(emu)
     (truth,) = truths
     assert (truth.pixel_x, truth.pixel_y) == sc.raster(spec, 2)
-    assert truth.cause == "pixel" and truth.first_sample == 4 * n
+    spp = FS / raw.drive_frequency_hz  # a change of material: at the first period start
+    assert truth.cause == "pixel" and 0 <= truth.first_sample - 4 * n <= spp
     assert raw.overrun_samples == 2 * n and raw.first_sample == 4 * n and raw.seq == 2
     assert emu.overrun_samples == 2 * n
     assert chunk(emu)[1].overrun_samples == 0  # counted once
@@ -543,7 +540,7 @@ def test_a_one_step_drive_change_from_a_steady_orbit_is_continuous(table) -> Non
     emu = ScanEmulator(table, adc, one_pixel(1000, pixel_s=pixel_s(1000, 65536)), "i", "r")
     g = two_orbits(table, 0)[2]
     walk(emu, g, 30)
-    assert emu.node == tapping(table, 0, g) and emu._ring is None
+    assert emu.node == tapping(table, 0, g) and not emu.ringing
     for to in (g + 1, g):  # up, then back down
         before = wait_for_phase(emu, 0.0, 0.05)
         steady = max_step(before)
@@ -623,7 +620,7 @@ def boundaries(table) -> list[dict]:
         )
         for _ in range(cpp - 1):
             prev = chunk(emu)[2]
-        assert emu._ring is None  # it settled within the pixel
+        assert not emu.ringing  # it settled within the pixel
     return out
 
 
@@ -636,15 +633,6 @@ def test_a_change_of_material_early_in_the_period_is_continuous(boundaries) -> N
         assert b["jump"] <= 2 * b["steady"], b
 
 
-@pytest.mark.xfail(
-    reason="scanner.py ScanEmulator._go starts a change's transient, integrated from drive "
-    "phase 0, at its sample nearest the phase phi reached (_ring_at = phase * L / P): "
-    "that is the motion phi of a period after a change at phase 0; once the tip has "
-    "touched the sample between 0 and phi (phi > ~0.75 of the period here) it has felt the "
-    "new material, and the deflection steps by ~1-5 nm (400-1800 counts, 20-35x the "
-    "orbit's slope) at the boundary",
-    strict=True,
-)
 def test_a_change_of_material_late_in_the_period_is_continuous(boundaries) -> None:
     late = [b for b in boundaries if b["phase"] >= 0.8]
     assert late  # the scan crosses boundaries there too
@@ -652,12 +640,6 @@ def test_a_change_of_material_late_in_the_period_is_continuous(boundaries) -> No
         assert b["jump"] <= 2 * b["steady"], b
 
 
-@pytest.mark.xfail(
-    reason="scanner.py ScanEmulator._go replaces the ringing transient by the new "
-    "change's, which is integrated from the steady node: a change made while the last "
-    "one still rings drops its remaining deviation, and the deflection steps by it",
-    strict=True,
-)
 def test_a_drive_change_while_the_last_one_rings_is_continuous(table) -> None:
     adc = AdcConfig(snr_db=None)
     emu = ScanEmulator(table, adc, one_pixel(20, pixel_s=pixel_s(20)), "sim0", "run1")
@@ -669,4 +651,7 @@ def test_a_drive_change_while_the_last_one_rings_is_continuous(table) -> None:
     assert truths[0].transient_samples > 2 * adc.chunk_samples  # still ringing after this
     emu.set_drive(f[2])
     after = chunk(emu)[2]
-    assert abs(int(after[0]) - int(ringing[-1])) <= 2 * steady
+    # the rings sum; what is left is a drive step's own, at the phase reached (docs/simulator.md)
+    spp = FS / f[1]
+    allowed = 2 * steady + steady * spp * (f[2] - f[1]) / f[1]
+    assert abs(int(after[0]) - int(ringing[-1])) <= allowed
