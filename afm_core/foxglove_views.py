@@ -21,6 +21,10 @@ the live bridge shows the first three, a recording holds all four (:class:`Previ
 - :class:`Orbit`: one window the model read, or the period it forecast: u and u-dot
   against drive phase (recordings only: ``windows`` and ``pred`` are not the bridge's).
 
+And, live only, :class:`ScanMaps`: per-pixel maps of a scanned sample (amplitude, 6th
+and 17th harmonic, drive frequency, the truth's mode 2) from the truth and the periods,
+drawn as rgb8 images (:func:`draw`) with a :class:`MapLegend` of their ranges.
+
 Input that cannot be shown (NaN, a sample rate that would make a bucket per sample, a
 time that does not fit a log time) raises :class:`afm_core.messages.MessageError` with a
 short reason the bridge counts; the view's state is left as it was.
@@ -29,6 +33,8 @@ short reason the bridge counts; the view's state is left as it was.
 from __future__ import annotations
 
 import math
+from collections import Counter, deque
+from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar
 
 import numpy as np
@@ -43,6 +49,7 @@ BOTH = ("qrnn", "harmonic")
 #: most points one message may make: more is a forged or misconfigured stream, refused
 MAX_POINTS_PER_MESSAGE = 1024
 _MAX_NS = (1 << 63) - 1
+_MAX_SAMPLE = 1 << 62  # a sample index past this is forged (centuries at 250 MS/s)
 
 
 def _f(description: str, **kw: Any) -> Any:
@@ -553,3 +560,492 @@ class Previews:
         return [(self.topics[keys.RAW], t, v) for t, v in self.envelope.flush()] + [
             (self.topics[keys.PERIODS], t, v) for t, v in self.response.flush()
         ]
+
+
+# --- maps of a scanned sample ---------------------------------------------------------
+
+#: columns and lines a map has at most (the bound of afm_core.sim.scan.SampleSpec)
+MAX_PIXELS = 1024
+#: the maps' topics: /afm/<i>/maps/<map> (a Foxglove topic; no Zenoh key is called so)
+MAPS = "maps"
+#: a map as drawn is at least this many screen pixels on its longer side (each pixel a
+#: square block: the app's smoothing would blur a 16 x 8 map into a gradient)
+MAP_SIDE = 256
+
+#: map -> (what it shows, unit); the mode 2 map's range is 0 to 1, the others the frame's
+MAP_NAMES: dict[str, tuple[str, str]] = {
+    "amplitude": ("mean amplitude of the periods in the pixel", "nm"),
+    "h6": ("mean amplitude of u at the 6th harmonic of the drive", "nm"),
+    "h17": ("mean amplitude of u at the 17th harmonic of the drive", "nm"),
+    "drive": ("drive frequency held, time-weighted over the pixel", "kHz"),
+    "mode2": ("share of the pixel's time the truth had mode 2 active", "share"),
+}
+_FIXED = {"mode2": (0.0, 1.0)}
+#: the colour of a pixel without data (no colour of the colormap)
+NO_DATA = (128, 128, 128)
+# viridis at 9 points, interpolated to 256 colours: dark (low) to yellow (high)
+_ANCHORS = np.array(
+    [
+        (68, 1, 84),
+        (71, 44, 122),
+        (59, 81, 139),
+        (44, 113, 142),
+        (33, 144, 141),
+        (39, 173, 129),
+        (92, 200, 99),
+        (170, 220, 50),
+        (253, 231, 37),
+    ],
+    float,
+)
+COLORMAP = (
+    np.stack(
+        [np.interp(np.linspace(0, 1, 256), np.linspace(0, 1, 9), _ANCHORS[:, c]) for c in range(3)],
+        axis=1,
+    )
+    .round()
+    .astype(np.uint8)
+)
+
+
+def map_topic(instrument: str, name: str) -> str:
+    """The Foxglove topic of map ``name`` (or ``legend``): /afm/<i>/maps/<name>."""
+    return f"/{keys.key(instrument, MAPS)}/{name}"
+
+
+class MapLegend(View):
+    """What the map images do not say: their scale, how much of the sample they hold."""
+
+    SCHEMA: ClassVar[str] = "afm.view.MapLegend"
+
+    run_id: Annotated[str, _f("Run the maps belong to")]
+    columns: Annotated[int, _f("Columns of the maps", ge=1)]
+    lines: Annotated[int, _f("Lines of the maps", ge=1)]
+    pixel_x: Annotated[int, _f("Column under the tip now (-1: none)")]
+    pixel_y: Annotated[int, _f("Line under the tip now (-1: none)")]
+    pixels_mapped: Annotated[int, _f("Pixels with at least one period", ge=0)]
+    periods: Annotated[int, _f("Periods placed in the maps this run", ge=0)]
+    scale: Annotated[int, _f("Image pixels a map pixel is wide and high", ge=1)]
+    min: Annotated[dict[str, float | None], _f("Each map's value at the colormap's low end")]
+    max: Annotated[dict[str, float | None], _f("Each map's value at its high end")]
+    units: Annotated[dict[str, str], _f("Each map's unit")]
+
+
+@dataclass(frozen=True)
+class MapImage:
+    """One map drawn: rgb8 rows, top line first (``data``: height x width x 3 bytes)."""
+
+    name: str
+    width: int
+    height: int
+    data: bytes
+    low: float | None  # the value drawn at the colormap's low end (None: no data)
+    high: float | None
+    unit: str
+
+    @property
+    def caption(self) -> str:
+        """The map and its range in words (the image's frame id)."""
+        if self.low is None or self.high is None:
+            return f"{self.name}: no data"
+        return f"{self.name} {self.low:.4g} to {self.high:.4g} {self.unit}"
+
+
+def draw(values: np.ndarray, fixed: tuple[float, float] | None = None, scale: int = 1):
+    """``values`` [lines, columns] in the colormap, NaN grey, each pixel a ``scale`` x
+    ``scale`` block: (rgb8 bytes, low, high). The range: ``fixed``, or the finite values'."""
+    ok = np.isfinite(values)
+    if fixed is not None:
+        lo, hi = fixed
+    elif ok.any():
+        lo, hi = float(values[ok].min()), float(values[ok].max())
+    else:
+        lo = hi = None
+    rgb = np.empty((*values.shape, 3), np.uint8)
+    rgb[...] = NO_DATA
+    if lo is not None and hi is not None:
+        span = hi - lo
+        # one value everywhere: the colormap's middle
+        x = (values[ok] - lo) / span if span > 0 else np.full(int(ok.sum()), 0.5)
+        rgb[ok] = COLORMAP[np.clip(np.round(x * 255), 0, 255).astype(np.intp)]
+    if scale > 1:
+        rgb = rgb.repeat(scale, axis=0).repeat(scale, axis=1)
+    return rgb.tobytes(), lo, hi
+
+
+class ScanMaps:
+    """Per-pixel maps of a scanned sample, live: the compositional-contrast images of
+    tapping-mode AFM (amplitude, 6th and 17th harmonic), the drive frequency held and
+    the truth's mode 2, from the truth stream and the featurizer's periods.
+
+    A truth's state lasts from its ``first_sample`` to the next truth's, and at most its
+    ``n_samples`` (a pixel's samples left). A period goes to the pixel whose state its
+    ``start_sample`` lies in; the last ``max_truths`` truths' spans are kept for the
+    periods that come after their truth. One that comes before it (past the newest
+    span) waits, at most ``max_pending`` periods in all (the oldest dropped past that).
+    A pixel scanned again starts afresh: the maps show the latest frame. A new run (a
+    RunStart, or a truth of another run) starts them over; the arrays are the run's
+    declared pixels (or, without a RunStart, grow to the truths' pixels), never more than
+    MAX_PIXELS a side: about 64 bytes a pixel, 64 MiB at 1024 x 1024.
+
+    A truth that cannot be placed (a pixel past the run's declared ones or past
+    MAX_PIXELS, a truth earlier than the last) raises :class:`MessageError` and changes
+    nothing. What became of periods is in ``counts`` (``take_counts``): placed,
+    unplaced (in no pixel's span, or too old), overflow (dropped waiting), other_run.
+    """
+
+    _SUMS = ("amp", "h6", "h17", "t", "drive", "m2")  # float64
+    _COUNTS = ("n_amp", "n_h6", "n_h17", "visit")  # int32
+
+    def __init__(self, max_truths: int = 1024, max_pending: int = 1 << 16) -> None:
+        self.max_truths = max_truths
+        self.max_pending = max_pending
+        self.counts: Counter[str] = Counter()
+        self._pending: deque[tuple[str, dict[str, np.ndarray]]] = deque()
+        self._n_pending = 0
+        self._ended: deque[str] = deque(maxlen=8)  # runs the maps went on from
+        self.run_id = ""
+        self.reset("")
+
+    # --- runs -------------------------------------------------------------------------
+
+    def reset(self, run_id: str) -> None:
+        """Forget the maps; periods waiting for this run's truths stay, the others go."""
+        if self.run_id and self.run_id != run_id:
+            self._ended.append(self.run_id)
+        self.run_id = run_id
+        self.declared: tuple[int, int] | None = None  # (columns, lines) of the RunStart
+        self.scan: bool | None = None  # the RunStart's config["scan"] (None: not heard)
+        self.stopped = False
+        self.nx = self.ny = 0  # the maps' extent
+        self._a: dict[str, np.ndarray] = {}  # [cap lines, cap columns]: allocated at a pixel
+        # the last max_truths truths' spans, rows first, end, x, y, visit, in [lo, hi)
+        self._sp = np.zeros((5, 2 * self.max_truths), np.int64)
+        self._lo = self._hi = 0
+        self._open: tuple[int, int, int, int, float, bool] | None = None
+        self._last_first = -1
+        self._visits = 0
+        self.pixel: tuple[int, int] | None = None  # under the tip
+        self.periods = 0
+        self.dirty = False
+        keep: deque[tuple[str, dict[str, np.ndarray]]] = deque()
+        for run, batch in self._pending:
+            if run == run_id:
+                keep.append((run, batch))
+            else:
+                self.counts["periods_other_run"] += batch["s"].size
+                self._n_pending -= batch["s"].size
+        self._pending = keep
+
+    def start(self, msg: m.RunStart) -> None:
+        """A run starts: new maps, of its declared pixels where it is a scan. Raises
+        :class:`MessageError` (``bad_pixels``) on pixels no scan has; the maps then grow
+        to the truths' pixels, MAX_PIXELS a side at most."""
+        if msg.run_id != self.run_id:
+            self.reset(msg.run_id)
+        config = msg.config if isinstance(msg.config, dict) else {}
+        self.scan = bool(config.get("scan", False))
+        if not self.scan:
+            self._a, self.nx, self.ny, self.dirty = {}, 0, 0, False
+            return
+        sample = config.get("sample")
+        pixels = sample.get("pixels") if isinstance(sample, dict) else None
+        ok = (
+            isinstance(pixels, list | tuple)
+            and len(pixels) == 2
+            and all(type(v) is int and 1 <= v <= MAX_PIXELS for v in pixels)
+        )
+        if not ok:
+            raise m.MessageError("bad_pixels", f"sample pixels {str(pixels)[:80]}")
+        nx, ny = pixels
+        self.declared = (nx, ny)
+        if self._a:  # truths of this run came first: keep what fits
+            self._resize(nx, ny, nx, ny)
+        self._retry()
+
+    def stop(self, msg: m.RunStop) -> None:
+        """The run ends: the last truth's state ends with its samples."""
+        if msg.run_id != self.run_id:
+            return
+        self._close(msg.samples)
+        self.stopped = True
+        self.dirty = self.dirty or bool(self._a)
+
+    @property
+    def is_scan(self) -> bool:
+        """Whether this run scans a sample (some truth named a pixel)."""
+        return bool(self._a) and self.scan is not False
+
+    # --- truth ------------------------------------------------------------------------
+
+    def add_truth(self, t: m.Truth) -> None:
+        same = t.run_id == self.run_id
+        x, y = t.pixel_x, t.pixel_y
+        pix = x >= 0 and y >= 0
+        if pix:
+            limit = self.declared if same and self.declared else (MAX_PIXELS, MAX_PIXELS)
+            if x >= limit[0] or y >= limit[1]:
+                raise m.MessageError(
+                    "pixel_out_of_range", f"pixel ({x}, {y}) of {limit[0]} x {limit[1]}"
+                )
+            if same and self.scan is False:
+                raise m.MessageError("not_a_scan", f"pixel ({x}, {y}) in a run that scans none")
+        if same and t.first_sample < self._last_first:
+            raise m.MessageError(
+                "out_of_order", f"first_sample {t.first_sample} < {self._last_first}"
+            )
+        if t.first_sample + t.n_samples > _MAX_SAMPLE:
+            raise m.MessageError("implausible_samples", f"first_sample {t.first_sample}")
+        if not same:
+            self.reset(t.run_id)
+        first, end = t.first_sample, t.first_sample + t.n_samples
+        prev = self._open
+        self._close(first)
+        if self._hi > self._lo:
+            last = self._hi - 1
+            self._sp[1, last] = min(self._sp[1, last], first)
+        visit = 0
+        if pix:
+            self._fit(x + 1, y + 1)
+            a = self._a
+            if t.cause == "pixel" or prev is None or (prev[2], prev[3]) != (x, y):
+                self._visits += 1
+                for name in (*self._SUMS, *self._COUNTS):
+                    a[name][y, x] = 0
+                a["visit"][y, x] = self._visits
+            visit = int(a["visit"][y, x])
+            self._open = (first, end, x, y, t.drive_frequency_hz, t.mode2_active)
+            self.pixel = (x, y)
+            self.dirty = True
+        else:
+            self.pixel = None
+        self._push((first, end, x if pix else -1, y if pix else -1, visit))
+        self._last_first = first
+        self._retry()
+
+    def _push(self, row: tuple[int, int, int, int, int]) -> None:
+        if self._hi == self._sp.shape[1]:  # the end of the buffer: the newest to the front
+            keep = self.max_truths - 1
+            self._sp[:, :keep] = self._sp[:, self._hi - keep : self._hi]
+            self._lo, self._hi = 0, keep
+        self._sp[:, self._hi] = row
+        self._hi += 1
+        self._lo = max(self._lo, self._hi - self.max_truths)
+
+    def _close(self, at: int) -> None:
+        """Credit the open truth's state up to sample ``at`` to its pixel."""
+        o, self._open = self._open, None
+        if o is None:
+            return
+        first, end, x, y, f, mode2 = o
+        d = float(max(0, min(end, at) - first))
+        a = self._a
+        a["t"][y, x] += d
+        a["drive"][y, x] += d * f
+        a["m2"][y, x] += d * mode2
+
+    def _fit(self, nx: int, ny: int) -> None:
+        """Make the maps cover ``nx`` columns and ``ny`` lines (checked against the limit)."""
+        if self.declared is not None:
+            cx, cy = self.declared
+            if not self._a:
+                self._resize(cx, cy, cx, cy)
+            return
+        nx, ny = max(nx, self.nx), max(ny, self.ny)
+        cy, cx = self._a["t"].shape if self._a else (0, 0)
+        if nx > cx or ny > cy:
+
+            def grown(n: int, cap: int) -> int:
+                return cap if n <= cap else min(MAX_PIXELS, max(16, 1 << (n - 1).bit_length()))
+
+            self._resize(nx, ny, grown(nx, cx), grown(ny, cy))
+        else:
+            self.nx, self.ny = nx, ny
+
+    def _resize(self, nx: int, ny: int, cap_x: int, cap_y: int) -> None:
+        old = self._a
+        new = {n: np.zeros((cap_y, cap_x), np.float64) for n in self._SUMS}
+        new |= {n: np.zeros((cap_y, cap_x), np.int32) for n in self._COUNTS}
+        if old:
+            h, w = min(cap_y, old["t"].shape[0]), min(cap_x, old["t"].shape[1])
+            for n, arr in new.items():
+                arr[:h, :w] = old[n][:h, :w]
+        self._a = new
+        self.nx, self.ny = nx, ny
+        if self._open is not None and not (self._open[2] < nx and self._open[3] < ny):
+            self._open = None
+
+    # --- periods ----------------------------------------------------------------------
+
+    def add_periods(self, msg: m.PeriodScalars, arrays: dict[str, np.ndarray]) -> None:
+        """Place the periods of ``msg`` (NaN values are left out of their map)."""
+        p = msg.n_periods
+        if p == 0 or (msg.run_id == self.run_id and self.scan is False):
+            return
+        orders = list(msg.harmonic_orders)
+        h = np.asarray(arrays["harmonics_nm"])
+        if h.shape != (p, len(orders)):
+            raise m.MessageError("wrong_shape", f"harmonics_nm {h.shape}, not {(p, len(orders))}")
+        s = np.asarray(arrays["start_sample"], np.float64)
+        if not np.isfinite(s).all():
+            raise m.MessageError("not_finite", "NaN or infinity in a start_sample")
+        nan = np.full(p, np.nan)
+
+        def order(k: int) -> np.ndarray:
+            return h[:, orders.index(k)].astype(np.float64) if k in orders else nan
+
+        batch = {
+            "s": s,
+            "amp": np.asarray(arrays["amplitude_nm"], np.float64),
+            "h6": order(6),
+            "h17": order(17),
+        }
+        if msg.run_id == self.run_id:
+            self._place(batch)
+        elif msg.run_id in self._ended:  # late: its run's maps are gone
+            self.counts["periods_other_run"] += p
+        else:
+            self._wait(msg.run_id, batch)  # its run's first truth has not come
+
+    def _wait(self, run: str, batch: dict[str, np.ndarray]) -> None:
+        self._pending.append((run, batch))
+        self._n_pending += batch["s"].size
+        while self._n_pending > self.max_pending:
+            over = self._n_pending - self.max_pending
+            r, b = self._pending[0]
+            n = b["s"].size
+            if n <= over:
+                self._pending.popleft()
+                cut = n
+            else:
+                self._pending[0] = (r, {k: v[over:] for k, v in b.items()})
+                cut = over
+            self._n_pending -= cut
+            self.counts["periods_overflow"] += cut
+
+    def _retry(self) -> None:
+        """Place the waiting periods of this run that a new truth (or start) may place."""
+        mine = [b for r, b in self._pending if r == self.run_id]
+        if not mine:
+            return
+        self._pending = deque((r, b) for r, b in self._pending if r != self.run_id)
+        self._n_pending = sum(b["s"].size for _, b in self._pending)
+        self._place({k: np.concatenate([b[k] for b in mine]) for k in mine[0]})
+
+    def _place(self, b: dict[str, np.ndarray]) -> None:
+        s = b["s"]
+        if self._hi == self._lo:
+            if self.stopped:
+                self.counts["periods_unplaced"] += s.size
+            else:
+                self._wait(self.run_id, b)
+            return
+        first, end, xs, ys, visits = self._sp[:, self._lo : self._hi]
+        g = np.searchsorted(first, s, side="right") - 1
+        gi = np.clip(g, 0, None)
+        inside = (g >= 0) & (s < end[gi])
+        later = ~inside & (g == first.size - 1)
+        if self.stopped:
+            later[:] = False
+        if later.any():
+            self._wait(self.run_id, {k: v[later] for k, v in b.items()})
+        ok = inside & (xs[gi] >= 0)
+        if ok.any():
+            x, y = xs[gi[ok]], ys[gi[ok]]
+            a = self._a
+            fits = (x < self.nx) & (y < self.ny)  # a span of before a resize
+            ok[ok] = fits
+            x, y = x[fits], y[fits]
+            # a later visit of the pixel began: this period is of the one before
+            now = a["visit"][y, x] == visits[gi[ok]]
+            ok[ok] = now
+            x, y = x[now], y[now]
+        n_ok = int(ok.sum())
+        self.counts["periods_unplaced"] += int(s.size - n_ok - later.sum())
+        if not n_ok:
+            return
+        cap_x = self._a["t"].shape[1]
+        u, inv = np.unique(y * cap_x + x, return_inverse=True)
+        inv = inv.ravel()
+        for name in ("amp", "h6", "h17"):
+            v = b[name][ok]
+            fin = np.isfinite(v)
+            self._a[name].reshape(-1)[u] += np.bincount(
+                inv, weights=np.where(fin, v, 0.0), minlength=u.size
+            )
+            self._a[f"n_{name}"].reshape(-1)[u] += np.bincount(inv[fin], minlength=u.size).astype(
+                np.int32
+            )
+        self.periods += n_ok
+        self.counts["periods_placed"] += n_ok
+        self.dirty = True
+
+    # --- the maps ---------------------------------------------------------------------
+
+    def take_counts(self) -> Counter[str]:
+        """What became of periods since the last call."""
+        out, self.counts = self.counts, Counter()
+        return out
+
+    @property
+    def waiting(self) -> int:
+        """Periods waiting for their pixel's truth."""
+        return self._n_pending
+
+    def maps(self) -> dict[str, np.ndarray]:
+        """Each map of MAP_NAMES, float [lines, columns], NaN where there is no data
+        (empty where no pixel is known). The pixel under the tip counts its state so far
+        as lasting its whole ``n_samples``."""
+        if not self._a:
+            return {}
+        a = {k: v[: self.ny, : self.nx] for k, v in self._a.items()}
+        t, drive, m2 = a["t"].copy(), a["drive"].copy(), a["m2"].copy()
+        if self._open is not None:
+            first, end, x, y, f, mode2 = self._open
+            d = float(end - first)
+            t[y, x] += d
+            drive[y, x] += d * f
+            m2[y, x] += d * mode2
+        with np.errstate(invalid="ignore", divide="ignore"):
+
+            def mean(total: np.ndarray, n: np.ndarray) -> np.ndarray:
+                return np.where(n > 0, total / np.where(n > 0, n, 1), np.nan)
+
+            return {
+                "amplitude": mean(a["amp"], a["n_amp"]),
+                "h6": mean(a["h6"], a["n_h6"]),
+                "h17": mean(a["h17"], a["n_h17"]),
+                "drive": mean(drive / 1e3, t),
+                "mode2": mean(m2, t),
+            }
+
+    def scale(self) -> int:
+        """Image pixels a map pixel is wide and high (at least MAP_SIDE on the longer side)."""
+        return max(1, MAP_SIDE // max(self.nx, self.ny, 1))
+
+    def frames(self) -> tuple[list[MapImage], MapLegend | None]:
+        """Every map drawn, and their legend (none before the first pixel)."""
+        maps = self.maps()
+        if not maps:
+            return [], None
+        k = self.scale()
+        images = []
+        for name, values in maps.items():
+            data, lo, hi = draw(values, _FIXED.get(name), k)
+            unit = MAP_NAMES[name][1]
+            images.append(MapImage(name, self.nx * k, self.ny * k, data, lo, hi, unit))
+        x, y = self.pixel or (-1, -1)
+        legend = MapLegend(
+            run_id=self.run_id,
+            columns=self.nx,
+            lines=self.ny,
+            pixel_x=x,
+            pixel_y=y,
+            pixels_mapped=int((self._a["n_amp"][: self.ny, : self.nx] > 0).sum()),
+            periods=self.periods,
+            scale=k,
+            min={i.name: i.low for i in images},
+            max={i.name: i.high for i in images},
+            units={i.name: i.unit for i in images},
+        )
+        return images, legend

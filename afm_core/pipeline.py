@@ -101,7 +101,7 @@ FOXGLOVE = Stage(
     "foxglove",
     "foxglove",
     "services.foxglove",
-    (RAW, RUN_START, RUN_STOP, PERIODS, MODES, ALERTS),
+    (RAW, TRUTH, RUN_START, RUN_STOP, PERIODS, MODES, ALERTS),
     (),
     observer=True,
 )

@@ -13,6 +13,9 @@ is the instrument):
   (and per sweep step)
 - /afm/<i>/modes/flags, afm.view.ModeFlags (JSON): the last window of each Modes batch,
   at most 20 a second
+- /afm/<i>/maps/<map>, foxglove.RawImage (protobuf, rgb8): while a sample is scanned,
+  per-pixel maps (amplitude, h6, h17, drive, mode2) about once a second, from the truth
+  and the periods; /afm/<i>/maps/legend, afm.view.MapLegend (JSON): their value ranges
 - /afm/<i>/alerts, afm.Alert (JSON, bytes as published): every alert
 - /afm/<i>/log, foxglove.Log (protobuf, for the Log panel): alerts, run start and stop,
   service state changes
@@ -42,8 +45,8 @@ from pathlib import Path
 from typing import Annotated
 
 import foxglove
-from foxglove.channels import LogChannel
-from foxglove.messages import Log, LogLevel, Timestamp
+from foxglove.channels import LogChannel, RawImageChannel
+from foxglove.messages import Log, LogLevel, RawImage, Timestamp
 from foxglove.websocket import ServerListener
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -66,6 +69,7 @@ MIB = 1 << 20
 STREAMS: dict[str, tuple[tuple[str, ...], int]] = {
     "raw": ((keys.RAW,), 32 * MIB),
     "periods": ((keys.PERIODS,), 8 * MIB),
+    "truth": ((keys.TRUTH,), 1 * MIB),
     "modes": ((keys.MODES,), 4 * MIB),
     "alerts": ((keys.ALERTS,), 1 * MIB),
     "run": ((keys.RUN_START, keys.RUN_STOP), 1 * MIB),
@@ -74,7 +78,11 @@ STREAMS: dict[str, tuple[tuple[str, ...], int]] = {
 
 
 #: the streams reduced to views: subscribed to only while a client watches the view
+#: (periods: the frequency response or a map). The truth is taken always (one a pixel or
+#: sweep step): a map watched later still knows the pixel under the tip
 FOLLOWED = ("raw", "periods", "modes")
+#: seconds after a run stops that its maps may still change (the featurizer's last periods)
+MAPS_LINGER_S = 2.0
 
 
 class BridgeSettings(BaseModel):
@@ -101,6 +109,9 @@ class BridgeSettings(BaseModel):
     modes_max_hz: Annotated[
         float, Field(description="Modes messages shown per second at most", gt=0)
     ] = 20.0
+    maps_hz: Annotated[
+        float, Field(description="Map frames per second while a sample is scanned", gt=0, le=10)
+    ] = 1.0
     max_services: Annotated[
         int, Field(description="Status channels at most (one per service name heard)", ge=1)
     ] = 32
@@ -235,6 +246,13 @@ class Bridge:
         self.envelope = views.Envelope(settings.envelope_hz)
         self.response = views.Response(settings.response_hz)
         self.reducers = {"raw": self.envelope, "periods": self.response}
+        self.maps = views.ScanMaps()
+        #: whether a client watches each followed stream's own view (raw, periods, modes)
+        self.shown = dict.fromkeys(FOLLOWED, True)
+        self.maps_watched = True
+        self._now = 0.0  # the step's monotonic time
+        self._maps_next = 0.0  # no map frame before (monotonic s)
+        self._maps_until = 0.0  # a stopped run's maps are sent until then
 
         def channel(name: str, schema: dict, source: str, what: str) -> foxglove.Channel:
             meta = {"zenoh_key": keys.key(instrument, source), "view": what}
@@ -265,6 +283,25 @@ class Bridge:
                 topic(instrument, keys.ALERTS), json_schema(m.Alert), keys.ALERTS, "as published"
             ),
         }
+        maps_source = f"{keys.key(instrument, keys.TRUTH)}, {keys.key(instrument, keys.PERIODS)}"
+        self.map_channels = {
+            name: RawImageChannel(
+                views.map_topic(instrument, name),
+                context=context,
+                metadata={
+                    "zenoh_key": maps_source,
+                    "view": f"{what} ({unit}); rgb8 viridis, grey: no data; its range in "
+                    "the frame id and maps/legend",
+                },
+            )
+            for name, (what, unit) in views.MAP_NAMES.items()
+        }
+        self.legend_channel = channel(
+            views.map_topic(instrument, "legend"),
+            views.MapLegend.json_schema(),
+            keys.TRUTH,
+            "the maps' value ranges, with each frame",
+        )
         self.log_channel = LogChannel(
             topic(instrument, "log"),
             context=context,
@@ -292,24 +329,33 @@ class Bridge:
 
     def watch(self) -> None:
         """Tell the intake which reduced streams a client looks at now; a view nobody
-        looks at any more forgets its open point (it would be stale when looked at)."""
-        for stream in ("raw", "periods", "modes"):
-            now = self.channels[stream].has_sinks()
+        looks at any more forgets its open point (it would be stale when looked at).
+        Periods are taken while the frequency response or a map is watched."""
+        self.maps_watched = self.legend_channel.has_sinks() or any(
+            ch.has_sinks() for ch in self.map_channels.values()
+        )
+        for stream in FOLLOWED:
+            shown = self.channels[stream].has_sinks()
             view = self.reducers.get(stream)
-            if view is not None and self.intake.watched[stream] and not now:
+            if view is not None and self.shown[stream] and not shown:
                 view.flush()
+            self.shown[stream] = shown
+            now = shown or (stream == "periods" and self.maps_watched)
             self.intake.watched[stream] = now
             if self.follow is not None:
                 self.follow(stream, now)
 
-    def step(self) -> int:
-        """Handle everything queued; the number of payloads handled."""
+    def step(self, now: float | None = None) -> int:
+        """Handle everything queued; the number of payloads handled. ``now``: monotonic
+        seconds (the maps' clock; None: time.monotonic())."""
+        self._now = time.monotonic() if now is None else now
         self.watch()
         done = 0
         for stream, handle in (
             ("status", self.on_status),
             ("alerts", self.on_alert),
             ("modes", self.on_modes),
+            ("truth", self.on_truth),  # before the periods: their pixels' spans
             ("periods", self.on_periods),
             ("raw", self.on_raw),
             ("run", self.on_run),  # last: a run/stop sends the points its data completed
@@ -325,6 +371,9 @@ class Bridge:
                 except Exception as exc:  # one payload never ends the bridge
                     log.exception("%s payload on %s", stream, key)
                     self.reject(stream, "error", repr(exc))
+        for name, n in self.maps.take_counts().items():
+            self.count(f"maps_{name}", n)
+        self.publish_maps()
         return done
 
     def serve(self, stopper: Stopper, every_s: float = 0.02) -> None:
@@ -343,6 +392,36 @@ class Bridge:
         if points:
             self.count(f"published_{stream}", len(points))
 
+    def publish_maps(self, final: bool = False) -> None:
+        """A frame of every map and its legend: about ``maps_hz`` a second while a sample
+        is scanned and the maps changed (``final``: now, at a run's stop), for
+        MAPS_LINGER_S after its stop; never when no sample is scanned or nobody watches."""
+        maps, now = self.maps, self._now
+        if not (maps.is_scan and maps.dirty and self.maps_watched):
+            return
+        if maps.stopped and not final and now > self._maps_until:
+            return
+        if not final and now < self._maps_next:
+            return
+        self._maps_next = now + 1.0 / self.settings.maps_hz
+        images, legend = maps.frames()
+        t_ns = time.time_ns()
+        for img in images:
+            frame = RawImage(
+                timestamp=_stamp(t_ns),
+                frame_id=img.caption,
+                width=img.width,
+                height=img.height,
+                encoding="rgb8",
+                step=3 * img.width,
+                data=img.data,
+            )
+            self.map_channels[img.name].log(frame, log_time=t_ns)
+        if legend is not None:
+            self.legend_channel.log(legend.model_dump_json().encode(), log_time=t_ns)
+        maps.dirty = False
+        self.count("published_maps")
+
     def log_line(self, t_ns: int, level: LogLevel, name: str, text: str) -> None:
         self.log_channel.log(
             Log(timestamp=_stamp(t_ns), level=level, message=text, name=name), log_time=t_ns
@@ -357,7 +436,13 @@ class Bridge:
 
     def on_periods(self, key: str, payload: bytes) -> None:
         d = m.decode(payload, expect=m.PeriodScalars)
-        self.publish("periods", self.response.add(d.msg, d.arrays))
+        if self.shown["periods"]:
+            self.publish("periods", self.response.add(d.msg, d.arrays))
+        if self.maps_watched:
+            self.maps.add_periods(d.msg, d.arrays)
+
+    def on_truth(self, key: str, payload: bytes) -> None:
+        self.maps.add_truth(m.decode(payload, expect=m.Truth).msg)
 
     def on_modes(self, key: str, payload: bytes) -> None:
         msg = m.decode(payload, expect=m.Modes).msg
@@ -378,10 +463,14 @@ class Bridge:
                 f"{msg.chunk_samples}{sweep_text(msg.config.get('sweep'))}"
             )
             self.log_line(msg.t_ns, LogLevel.Info, "fpga_sim", text)
+            self.maps.start(msg)  # last: its bad pixels are a rejection, the line is out
         elif isinstance(msg, m.RunStop):
             # the run's last buckets: nothing more will complete them
             self.publish("raw", self.envelope.flush())
             self.publish("periods", self.response.flush())
+            self.maps.stop(msg)
+            self.publish_maps(final=True)
+            self._maps_until = self._now + MAPS_LINGER_S
             text = (
                 f"run {msg.run_id} {msg.status}{': ' + msg.reason if msg.reason else ''}: "
                 f"{msg.chunks} chunks, {msg.samples} samples, {msg.overrun_samples} overrun"
@@ -415,7 +504,8 @@ class Bridge:
 
 def layout(instrument: str):
     """A Foxglove layout of every channel: envelope and flags against time, the frequency
-    response against drive frequency, the log, the services' status."""
+    response against drive frequency, the log, the services' status; below them the
+    maps of a scanned sample, one Image panel each, and their legend."""
     import foxglove.layouts as fl
 
     def t(name: str) -> str:
@@ -478,13 +568,35 @@ def layout(instrument: str):
     def col(*items) -> fl.SplitContainer:
         return fl.SplitContainer(direction="column", items=[fl.SplitItem(content=c) for c in items])
 
+    def image(name: str) -> fl.ImagePanel:
+        what, unit = views.MAP_NAMES[name]
+        mode = fl.ImageModeConfig(image_topic=views.map_topic(instrument, name))
+        return fl.ImagePanel(
+            title=f"{name}: {what} ({unit})", config=fl.ImageConfig(image_mode=mode)
+        )
+
+    legend = fl.RawMessagesPanel(
+        config=fl.RawMessagesConfig(topic_path=views.map_topic(instrument, "legend"))
+    )
+    maps = fl.SplitContainer(
+        direction="row",
+        items=[fl.SplitItem(content=image(n)) for n in views.MAP_NAMES]
+        + [fl.SplitItem(content=legend)],
+    )
+    live = fl.SplitContainer(
+        direction="row",
+        items=[
+            fl.SplitItem(proportion=2, content=col(envelope, response, harmonics)),
+            fl.SplitItem(proportion=1, content=col(probability, active)),
+            fl.SplitItem(proportion=1, content=col(logs, status)),
+        ],
+    )
     return fl.Layout(
         content=fl.SplitContainer(
-            direction="row",
+            direction="column",
             items=[
-                fl.SplitItem(proportion=2, content=col(envelope, response, harmonics)),
-                fl.SplitItem(proportion=1, content=col(probability, active)),
-                fl.SplitItem(proportion=1, content=col(logs, status)),
+                fl.SplitItem(proportion=2, content=live),
+                fl.SplitItem(proportion=1, content=maps),
             ],
         )
     )
@@ -568,8 +680,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="afm foxglove",
         description="Show the live instrument in Foxglove: a Foxglove WebSocket server with "
         "the deflection envelope, the frequency response (amplitude, harmonics), the mode "
-        "flags, alerts and every service's status. Open it in Foxglove: Open connection -> "
-        "Foxglove WebSocket -> ws://localhost:PORT.",
+        "flags, alerts, every service's status and, while a sample is scanned, its maps "
+        "(amplitude, 6th and 17th harmonic, drive, mode 2). Open it in Foxglove: Open "
+        "connection -> Foxglove WebSocket -> ws://localhost:PORT.",
     )
     add_settings(p, BridgeSettings, SERVICE)
     p.add_argument(

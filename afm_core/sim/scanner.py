@@ -297,6 +297,9 @@ class ScanEmulator:
         phase = old.phase_at((self._at + k) % old.L)
         self._go(node, "pixel", self.sample + k, phase)
         self._ring_of(key, node, self.sample + k)
+        # the pixel, and its truth, begin with the chunk: the tip meets the new material
+        # at its next contact, which the first period start precedes
+        self._state_first = self.sample
 
     def _advance(self, played: int) -> None:
         """The chunk is over; ``played`` of its samples were the current node's."""
