@@ -49,7 +49,7 @@ BOTH = ("qrnn", "harmonic")
 #: most points one message may make: more is a forged or misconfigured stream, refused
 MAX_POINTS_PER_MESSAGE = 1024
 _MAX_NS = (1 << 63) - 1
-_MAX_SAMPLE = 1 << 62  # a sample index past this is forged (centuries at 250 MS/s)
+_MAX_SAMPLE = m.MAX_SAMPLE  # a sample index past this is forged (messages.py)
 
 
 def _f(description: str, **kw: Any) -> Any:
@@ -565,7 +565,7 @@ class Previews:
 # --- maps of a scanned sample ---------------------------------------------------------
 
 #: columns and lines a map has at most (the bound of afm_core.sim.scan.SampleSpec)
-MAX_PIXELS = 1024
+MAX_PIXELS = m.MAX_PIXELS
 #: the maps' topics: /afm/<i>/maps/<map> (a Foxglove topic; no Zenoh key is called so)
 MAPS = "maps"
 #: a map as drawn is at least this many screen pixels on its longer side (each pixel a

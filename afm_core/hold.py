@@ -247,46 +247,53 @@ class HoldNode(Node):
         if before is not None and self.runs.run != before:  # a new run: read the drive again
             self.counters["runs"] += 1
             self.doing, self._goal, self._climb = "reading", None, []
+            self.known, self._hold_at, self.held_since_sample = [], None, None  # another sample
             if self.asked is None:
                 self.want = math.nan
         if self.asked is not None or self.want is not None or self.doing == "reading":
             return []
         a = d.arrays
-        at = np.abs(a["drive_frequency_hz"] - self.drive_hz) < 1e-3 * max(self.grid_hz, 1.0)
-        at &= a["start_sample"] >= self.applies_at
-        if d.msg.n_periods == 0 or not at.any():
-            return []
-        if self._skip_to < 0:
-            spp = d.msg.sample_rate_hz / self.drive_hz
-            first = float(a["start_sample"][at][0])
-            self._skip_to = first + self.config.settle_periods * spp
-        use = at & (a["start_sample"] >= self._skip_to)
         orders = list(d.msg.harmonic_orders)
         try:
             feats = period_features(a, orders)
             j1, jn = orders.index(1), orders.index(MODE_HARMONIC[self.config.mode])
         except ValueError as exc:
-            self.reject("no_harmonics", str(exc))
+            return self.reject("no_harmonics", str(exc))
+        start = a["start_sample"]
+        finite = np.isfinite(start) & np.isfinite(a["amplitude_nm"]) & np.isfinite(feats).all(1)
+        if not finite.all():  # a forged or broken frame: what it says is not measured
+            self.reject("not_finite", f"{int((~finite).sum())} of {finite.size} periods")
+        at = finite & (
+            np.abs(a["drive_frequency_hz"] - self.drive_hz) < 1e-3 * max(self.grid_hz, 1.0)
+        )
+        at &= start >= self.applies_at
+        if d.msg.n_periods == 0 or not at.any():
+            return []
+        if self._skip_to < 0:
+            spp = min(d.msg.sample_rate_hz / self.drive_hz, 1e7)  # samples a period
+            self._skip_to = float(start[at][0]) + self.config.settle_periods * spp
+        n = sum(len(x) for x in self._amps)
+        use = np.flatnonzero(at & (start >= self._skip_to))[: self.config.measure_periods - n]
+        if use.size == 0:
             return []
         h = a["harmonics_nm"][use].astype(np.float64)
         self._feats.append(feats[use])
         self._ratio.append(h[:, jn] / np.maximum(h[:, j1], 1e-12))
         self._amps.append(a["amplitude_nm"][use].astype(np.float64))
-        n = sum(len(x) for x in self._amps)
-        if n >= self.config.measure_periods:
+        if n + use.size >= self.config.measure_periods:
             f = np.concatenate(self._feats).mean(axis=0, keepdims=True)
             meas = Measurement(
                 drive_hz=self.drive_hz,
                 ratio=float(np.concatenate(self._ratio).mean()),
                 probability=float(self.probe.probability({"harmonic": f})[0]),
                 amplitude_nm=float(np.concatenate(self._amps).mean()),
-                periods=n,
+                periods=n + use.size,
             )
             self._reset_measure()
             self._skip_to = 0.0  # measure on (a new frequency resets it)
             self.counters["measurements"] += 1
             self.last = meas
-            self._decide(meas, int(a["start_sample"][use][-1]))
+            self._decide(meas, int(start[use[-1]]))
         return []
 
     # --- deciding ----------------------------------------------------------------------

@@ -200,6 +200,12 @@ class RunStop(Message):
     ] = 0
 
 
+#: the most pixels a scanned sample has a side (and what a Truth's pixel may name)
+MAX_PIXELS = 1024
+#: a sample index past this is forged (centuries at 250 MS/s)
+MAX_SAMPLE = 1 << 62
+
+
 class Truth(Message):
     """What the simulator knows of one sweep step (simulation only; evaluation reads it)."""
 
@@ -208,8 +214,18 @@ class Truth(Message):
     step: Annotated[int, _f("Sweep step index within the run", ge=0)]
     direction: Annotated[int, _f("+1 forward, -1 backward")]
     repeat: Annotated[int, _f("Which repetition of the sweep", ge=0)]
-    first_sample: Annotated[int, _f("First sample of this step since run start", ge=0)]
-    n_samples: Annotated[int, _f("Samples at this step", gt=0)]
+    first_sample: Annotated[
+        int, _f("First sample of this step since run start", ge=0, le=MAX_SAMPLE)
+    ]
+    n_samples: Annotated[
+        int,
+        _f(
+            "Samples at this step (scanning: to the pixel's end, unless a later truth "
+            "begins first: a state lasts until the next truth's first_sample)",
+            gt=0,
+            le=MAX_SAMPLE,
+        ),
+    ]
     drive_frequency_hz: Annotated[float, _f("Drive frequency, Hz", gt=0)]
     omega: Annotated[float, _f("Drive frequency / f0", gt=0)]
     rms_q_nm: Annotated[list[float], _f("RMS of q1, q2, q3 about their means, nm")]
@@ -248,8 +264,12 @@ class Truth(Message):
             "(its transient played), or further (no transient: the nearest orbit plays)"
         ),
     ] = "sweep"
-    pixel_x: Annotated[int, _f("Scanned sample: the pixel's column (-1: no sample)", ge=-1)] = -1
-    pixel_y: Annotated[int, _f("Scanned sample: the pixel's line (-1: no sample)", ge=-1)] = -1
+    pixel_x: Annotated[
+        int, _f("Scanned sample: the pixel's column (-1: no sample)", ge=-1, lt=MAX_PIXELS)
+    ] = -1
+    pixel_y: Annotated[
+        int, _f("Scanned sample: the pixel's line (-1: no sample)", ge=-1, lt=MAX_PIXELS)
+    ] = -1
     material: Annotated[
         str, _f("Scanned sample: the material under the tip (empty: no sample)")
     ] = ""

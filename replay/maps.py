@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from afm_core import messages as m
+
 #: the harmonic orders the maps draw
 HARMONICS = (6, 17)
 #: truth causes that begin a pixel
@@ -79,7 +81,8 @@ def material_names(truth: list, config: dict[str, Any] | None = None) -> list[st
     list of names, of objects with a ``name``, or a mapping by name), then any other
     the truth names, in order of first appearance."""
     names: list[str] = []
-    listed = ((config or {}).get("sample") or {}).get("materials") or []
+    sample = (config or {}).get("sample")
+    listed = (sample.get("materials") if isinstance(sample, dict) else None) or []
     if isinstance(listed, dict):
         listed = list(listed)
     for x in listed:
@@ -96,9 +99,14 @@ def _grid(truth: list, config: dict[str, Any] | None) -> tuple[int, int]:
     """(nx, ny): config["sample"]["pixels"] when given, never smaller than the truth's."""
     nx = max(t.pixel_x for t in truth) + 1
     ny = max(t.pixel_y for t in truth) + 1
-    pixels = ((config or {}).get("sample") or {}).get("pixels")
-    if isinstance(pixels, list | tuple) and len(pixels) == 2:
-        nx, ny = max(nx, int(pixels[0])), max(ny, int(pixels[1]))
+    sample = (config or {}).get("sample")
+    pixels = sample.get("pixels") if isinstance(sample, dict) else None
+    if (
+        isinstance(pixels, list | tuple)
+        and len(pixels) == 2
+        and all(type(v) is int and 1 <= v <= m.MAX_PIXELS for v in pixels)
+    ):  # a recording's config is not trusted: a forged one cannot size the maps
+        nx, ny = max(nx, pixels[0]), max(ny, pixels[1])
     return nx, ny
 
 

@@ -495,14 +495,20 @@ def plot_hidden_units(run: Run, wf: WindowFlags, path: Path) -> dict:
 
 def truth_spans(truth: list[m.Truth], mode: int) -> list[tuple[int, int]]:
     """(first sample, samples) of each stretch where the truth has ``mode`` active,
-    contiguous steps merged."""
+    contiguous steps merged; a state ends where the next truth begins (a scan's truth
+    says the samples to its pixel's end, which a later drive change cuts short)."""
+    ts = sorted(truth, key=lambda t: t.first_sample)
     spans: list[list[int]] = []
-    for t in sorted(truth, key=lambda t: t.first_sample):
-        if getattr(t, f"mode{mode}_active"):
-            if spans and spans[-1][0] + spans[-1][1] == t.first_sample:
-                spans[-1][1] += t.n_samples
-            else:
-                spans.append([t.first_sample, t.n_samples])
+    for i, t in enumerate(ts):
+        n = t.n_samples
+        if i + 1 < len(ts):
+            n = min(n, ts[i + 1].first_sample - t.first_sample)
+        if n <= 0 or not getattr(t, f"mode{mode}_active"):
+            continue
+        if spans and spans[-1][0] + spans[-1][1] == t.first_sample:
+            spans[-1][1] += n
+        else:
+            spans.append([t.first_sample, n])
     return [(a, n) for a, n in spans]
 
 

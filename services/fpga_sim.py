@@ -43,6 +43,7 @@ from afm_core.sim.scanner import ScanEmulator
 from afm_core.sim.truth import rule as truth_rule
 from afm_core.transport import Session, TransportConfig
 from services._runner import (
+    RejectLog,
     StatusBeat,
     Stopper,
     add_transport_args,
@@ -156,8 +157,10 @@ def check_playable(settings: FpgaSimSettings) -> int:
     if not s.scan:
         check_sweep(s.sim, s.adc, s.sweep, s.sweep_budget, s.transients)
         return build_work(s.sim, s.sweep, s.transients)
-    n = check_sweep(s.sim, s.adc, scan_plan(s), s.sweep_budget)
-    check_scan(s.sample, n, s.sweep_budget)
+    plan = scan_plan(s)
+    n = check_sweep(s.sim, s.adc, plan, s.sweep_budget)
+    grid = plan_omegas(s.sim, plan) * s.sim.f0_hz
+    check_scan(s.sample, grid, s.sweep_budget, s.adc.sample_rate_hz, s.adc.chunk_samples)
     return scan_work(n, len(s.sample.materials))
 
 
@@ -339,6 +342,7 @@ class FpgaSim:
         self.run_id = ""
         self.state = "idle"
         self._commands: queue.Queue[Command] = queue.Queue()
+        self._drive_log = RejectLog(log, "drive request")
         self.job: SweepJob | None = None  # a sweep being computed
         self.sweep_error: str | None = None  # why the last accepted sweep is not in force
         session.queryable(keys.key(inst, keys.CONTROL), self._on_query)
@@ -380,7 +384,7 @@ class FpgaSim:
                 req = m.DriveRequest.model_validate_json(payload)
             except Exception as exc:
                 self.counters["drive_rejected"] += 1
-                log.warning("drive request refused: %s", str(exc).splitlines()[0])
+                self._drive_log("bad_request", str(exc).splitlines()[0])
                 reply = m.DriveReply(ok=False, run_id=self.run_id, error=f"bad request: {exc}")
                 return reply.model_dump_json().encode()
         return self._through_loop(
@@ -454,6 +458,10 @@ class FpgaSim:
             return self._reply(False, "set_sweep needs a sweep")
         if self.state == "running":
             return self._reply(False, "stop the run before changing the sweep")
+        if self.settings.scan and self.settings.sample.grid_hz is not None:
+            return self._reply(
+                False, "scanning a sample: its drive grid is the sample's (--sample-grid-hz)"
+            )
         settings = self.settings.model_copy(update={"sweep": req.sweep})
         try:
             work = check_playable(settings)
@@ -563,7 +571,7 @@ class FpgaSim:
                 self.counters["overrun_chunks"] += behind
                 self.counters["overrun_samples"] += behind * n
                 if emu.done:
-                    self.stop_run("completed", f"{self.settings.sweep.repeats} sweep(s) done")
+                    self.stop_run("completed", self._done_reason())
                     return
         self.pacer.wait_until((emu.sample + n) / fs)
         t0 = time.perf_counter()
@@ -580,7 +588,12 @@ class FpgaSim:
         self.counters["publish_us"] += int(1e6 * (t2 - t1))
         self.counters["samples_published"] = emu.sample - emu.overrun_samples
         if emu.done:
-            self.stop_run("completed", f"{self.settings.sweep.repeats} sweep(s) done")
+            self.stop_run("completed", self._done_reason())
+
+    def _done_reason(self) -> str:
+        if self.settings.scan:
+            return f"{self.settings.sample.frames} frame(s) scanned"
+        return f"{self.settings.sweep.repeats} sweep(s) done"
 
     def wait_for_consumers(self, stopper: Stopper) -> bool:
         """Before the first run: until every service of ``wait_for`` has beaten (heard on

@@ -35,7 +35,7 @@ player holds:
 A transient is kept as its deviation from the landing orbit at :data:`RING_POINTS`
 phases a period (int16 with a scale of its own), read at the ADC's samples chunk by
 chunk (:func:`upsample`): a sixth of the memory of keeping it at 250 MS/s, with the 40th
-harmonic still eight points a cycle.
+harmonic still six points a cycle.
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ import numba as nb
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from afm_core.messages import MAX_PIXELS
 from afm_core.sim import dynamics
 from afm_core.sim.params import SimParams
 from afm_core.sim.sweep import SweepResult, integration_grid, run_sweep
@@ -71,7 +72,7 @@ _BLOCK = 16
 class Material(BaseModel):
     """One material of the sample: what the tip-sample force sees."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     name: Annotated[str, Field(description="Its name", min_length=1, max_length=32)]
     modulus_gpa: Annotated[float, Field(description="Effective modulus E*, GPa", gt=0, le=1e3)]
@@ -99,7 +100,7 @@ DEFAULT_MATERIALS = (
 class SampleSpec(BaseModel):
     """The sample a scan plays: its materials, their map, the raster."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     materials: Annotated[
         list[Material], Field(description="The materials, indexed from 0", min_length=1)
@@ -132,8 +133,9 @@ class SampleSpec(BaseModel):
         tuple[float, float, float] | None,
         Field(
             description="The frequencies the drive may be set to: lowest, highest, step, Hz "
-            "(null: the sweep's start, stop and step). The default spans both default "
-            "materials' bands from below their hysteresis"
+            "(null: the sweep's start, stop and step; the highest is the last step at or "
+            "below it). The default spans both default materials' bands from below their "
+            "hysteresis"
         ),
     ] = (165_000.0, 177_600.0, 332.0)
 
@@ -147,8 +149,9 @@ class SampleSpec(BaseModel):
     @field_validator("pixels")
     @classmethod
     def _pixels(cls, v: tuple[int, int]) -> tuple[int, int]:
-        if not (1 <= v[0] <= 1024 and 1 <= v[1] <= 1024):
-            raise ValueError(f"{v}: give 1-1024 columns and 1-1024 lines")
+        top = MAX_PIXELS
+        if not (1 <= v[0] <= top and 1 <= v[1] <= top):
+            raise ValueError(f"{v}: give 1-{top} columns and 1-{top} lines")
         return v
 
     @model_validator(mode="after")
@@ -452,6 +455,8 @@ def build_scan(
         except BaseException:
             pool.shutdown(wait=True, cancel_futures=True)
             raise
+    if not all(math.isfinite(r.scale) for r in rings.values()):
+        raise ValueError("a transition's motion is not finite (no orbit to land on)")
     return ScanTable(
         omega=omegas,
         materials=list(mats),
@@ -502,14 +507,29 @@ def ring_bytes_estimate(grid_points: int, materials: int) -> int:
     return transitions(nodes, materials) * RING_PERIODS * RING_POINTS * 2
 
 
-def check_scan(spec: SampleSpec, grid_points: int, budget_bytes: int) -> None:
-    """Refuse, before anything is computed, a scan whose transitions would not fit."""
-    need = ring_bytes_estimate(grid_points, len(spec.materials))
+def check_scan(
+    spec: SampleSpec,
+    grid_hz: np.ndarray,
+    budget_bytes: int,
+    sample_rate_hz: float,
+    chunk_samples: int,
+) -> None:
+    """Refuse, before anything is computed, a scan that cannot be played: transitions
+    that would not fit ``budget_bytes``, a start off the grid (``grid_hz``, its
+    frequencies), a pixel of more samples than a clock counts."""
+    need = ring_bytes_estimate(grid_hz.shape[0], len(spec.materials))
     if need > budget_bytes:
         raise ValueError(
-            f"a scan of {len(spec.materials)} materials over {grid_points} frequencies may "
-            f"hold {need / 2**20:.0f} MiB of transients, over the {budget_bytes / 2**20:.0f} "
-            "MiB allowed (fewer materials or frequencies)"
+            f"a scan of {len(spec.materials)} materials over {grid_hz.shape[0]} frequencies "
+            f"may hold {need / 2**20:.0f} MiB of transients, over the "
+            f"{budget_bytes / 2**20:.0f} MiB allowed (fewer materials or frequencies)"
         )
-    if math.prod(spec.pixels) < 1:
-        raise ValueError("a scan needs at least one pixel")
+    half = 0.5 * (grid_hz[1] - grid_hz[0]) if grid_hz.shape[0] > 1 else 1.0
+    lo, hi = grid_hz[0] - half, grid_hz[-1] + half
+    if spec.start_hz is not None and not lo <= spec.start_hz <= hi:
+        raise ValueError(
+            f"sample.start_hz = {spec.start_hz:.6g}: outside the grid's "
+            f"{grid_hz[0]:.6g}..{grid_hz[-1]:.6g} Hz"
+        )
+    if math.ceil(spec.pixel_s * sample_rate_hz / chunk_samples) * chunk_samples >= 2**62:
+        raise ValueError(f"sample.pixel_s = {spec.pixel_s}: more samples than a clock counts")

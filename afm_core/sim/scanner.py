@@ -5,8 +5,9 @@ It plays a :class:`~afm_core.sim.scan.ScanTable` as :class:`~afm_core.sim.fpga.F
 plays a sweep, through the same :class:`~afm_core.sim.fpga.Digitiser` (noise, ADC,
 frames), at the same cost a chunk: one node's periodic buffer read circularly, and while
 a transition rings its deviation read at the ADC's samples (:func:`~afm_core.sim.scan.upsample`)
-and added. A pixel is whole chunks; the material under the tip changes where a pixel
-begins, a drive command (:meth:`ScanEmulator.set_drive`) at the next chunk's first sample.
+and added. A pixel is whole chunks; the material under the tip changes at the first drive-period
+start of a pixel's first chunk, a drive command (:meth:`ScanEmulator.set_drive`) at the
+next chunk's first sample.
 A Truth is published where each pixel begins (``cause: pixel``) and where a drive
 change lands within one (``drive``, ``drive_jump``).
 """
@@ -52,6 +53,14 @@ def _accumulate(out, ring, scale):
     """out += ring * scale (float32; rings that overlap)."""
     for i in range(out.shape[0]):
         out[i] += np.float32(ring[i]) * scale
+
+
+#: a chunk's header for the compile at construction (nothing is published)
+_WARM_HEADER = {
+    "instrument": "warm", "run_id": "warm", "seq": 0, "t_ns": 0, "first_sample": 0,
+    "drive_frequency_hz": 1.0, "drive_phase_rad": 0.0, "sweep_step": 0,
+    "overrun_samples": 0,
+}  # fmt: skip
 
 
 def chunks_per_pixel(adc: AdcConfig, spec: sc.SampleSpec) -> int:
@@ -105,6 +114,10 @@ class ScanEmulator:
         self._cache: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
         self._cache_bytes = 0
         self._prewarm()
+        # compile now, not on the clock: rings that overlap are summed in float32
+        acc = np.zeros(1, np.float32)
+        _accumulate(acc, np.zeros(1, np.int16), np.float32(1.0))
+        self.adc_side.chunk([(self._signals[self._node], 0, acc, 1.0, 0, 1)], **_WARM_HEADER)
         self._state_first = 0
         self._cause = "pixel"
         self._truth_due = True
@@ -160,7 +173,8 @@ class ScanEmulator:
         """The drive frequency a grid point really plays (P fs / L of its buffer), Hz;
         the one playing now by default."""
         if grid is None:
-            P, L = self._signals[self._node].P, self._signals[self._node].L
+            sig = self._signals[self._node]  # once: the status thread reads it too
+            P, L = sig.P, sig.L
         else:
             P, L = cycle(self._spp(grid))
         return P * self.adc.sample_rate_hz / L

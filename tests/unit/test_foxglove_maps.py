@@ -256,11 +256,16 @@ def test_a_pixel_scanned_again_starts_afresh() -> None:
 def test_a_truth_past_the_declared_pixels_is_refused_and_changes_nothing() -> None:
     maps = scanned()
     before = maps.maps()
+    # a pixel past MAX_PIXELS or a sample index no run reaches: no Truth is made of them
+    # (a payload saying so is refused when decoded)
+    for x, y, first in ((0, 10**6, NX * NY * L), (1, 1, 2**62 + 1)):
+        with pytest.raises(ValueError):
+            truth(first, L, x, y)
     for bad in (
         truth(NX * NY * L, L, NX, 0),  # one column past the declared ones
-        truth(NX * NY * L, L, 0, 10**6),
+        truth(NX * NY * L, L, 0, m.MAX_PIXELS - 1),  # a line past them
         truth(0, L, 1, 1),  # earlier than the last truth
-        truth(2**62, L, 1, 1),  # a sample index no run reaches
+        truth(2**62 - L // 2, L, 1, 1),  # a sample index no run reaches
     ):
         with pytest.raises(m.MessageError) as exc:
             maps.add_truth(bad)
@@ -270,9 +275,7 @@ def test_a_truth_past_the_declared_pixels_is_refused_and_changes_nothing() -> No
     assert maps.nx == NX and maps.ny == NY
     # without a RunStart the maps grow to the truths' pixels, never past MAX_PIXELS
     fresh = views.ScanMaps()
-    with pytest.raises(m.MessageError) as exc:
-        fresh.add_truth(truth(0, L, 5000, 5000, run="unstarted"))
-    assert exc.value.reason == "pixel_out_of_range" and fresh.maps() == {}
+    assert fresh.maps() == {}
     fresh.add_truth(truth(0, L, 20, 2, run="unstarted"))
     assert fresh.maps()["drive"].shape == (3, 21) and fresh._a["t"].shape == (16, 32)
     # a RunStart with pixels no scan has: refused, the maps then grow as without one
@@ -343,7 +346,7 @@ def test_the_bridge_draws_the_maps_about_once_a_second_while_scanning(tmp_path) 
         put(intake, keys.TRUTH, t)
     b.step(now=10.5)  # half a second later: no frame yet
     # a forged truth far outside the declared raster: counted, nothing allocated
-    put(intake, keys.TRUTH, truth(NX * NY * L, L, 10**6, 10**6, seq=99))
+    put(intake, keys.TRUTH, truth(NX * NY * L, L, m.MAX_PIXELS - 1, m.MAX_PIXELS - 1, seq=99))
     b.step(now=11.1)
     put(intake, keys.RUN_STOP, run_stop())
     b.step(now=11.2)  # the stop: its last frame
