@@ -258,6 +258,15 @@ class StepSignal:
         """Drive phase of sample ``pos``, as a fraction of a period in [0, 1)."""
         return (pos * self.P % self.L) / self.L
 
+    def hz(self, sample_rate_hz: float) -> float:
+        """The drive frequency it plays: P periods in L samples."""
+        return self.P * sample_rate_hz / self.L
+
+    def samples_into_period(self, phase_fraction: float) -> int:
+        """The sample nearest ``phase_fraction`` of a period after the period's start:
+        where a transient that begins at phase 0 is read from, begun at that phase."""
+        return round(phase_fraction * self.L / self.P)
+
 
 def step_signal(table_counts: np.ndarray, samples_per_period: float) -> StepSignal:
     """The periodic buffer of one orbit (``table_counts``: float32[TABLE + 1], its phase-0
@@ -314,9 +323,15 @@ def _synth(clean, pos, noise, noise_offset, ring, scale, lo, hi, out):
 _NO_RING = np.zeros(0, np.int16)
 
 
+def whole_chunks(adc: AdcConfig, seconds: float) -> int:
+    """Whole chunks that ``seconds`` of dwell take, at least one (OverflowError for a
+    dwell no clock reaches)."""
+    return max(1, math.ceil(seconds * adc.sample_rate_hz / adc.chunk_samples))
+
+
 def chunks_per_step(adc: AdcConfig, plan: m.SweepPlan) -> int:
-    """Whole chunks a step dwells (OverflowError for a dwell no clock reaches)."""
-    return max(1, math.ceil(plan.dwell_s * adc.sample_rate_hz / adc.chunk_samples))
+    """Whole chunks a step dwells."""
+    return whole_chunks(adc, plan.dwell_s)
 
 
 #: drive frequencies a sweep may use, as multiples of the first free resonance f0: the
@@ -487,6 +502,16 @@ class Digitiser:
 
 #: (key name, message, payload): what fpga_sim publishes for one chunk
 Frame = tuple[str, m.Message, bytes | bytearray]
+#: a frame with a raw chunk's samples decoded (None for the others)
+Decoded = tuple[str, m.Message, dict[str, np.ndarray] | None]
+
+
+def with_samples(frames: list[Frame]) -> list[Decoded]:
+    """``frames`` with each raw chunk's samples as an array (tests, offline use)."""
+    return [
+        (name, msg, m.decode(payload).arrays if name == keys.RAW else None)
+        for name, msg, payload in frames
+    ]
 
 
 class FpgaEmulator:
@@ -565,8 +590,7 @@ class FpgaEmulator:
 
     def frequency_hz(self, step: int | None = None) -> float:
         """The drive frequency a step really plays (P fs / L), Hz."""
-        sig = self._signals[self._pos if step is None else step]
-        return sig.P * self.adc.sample_rate_hz / sig.L
+        return self._signals[self._pos if step is None else step].hz(self.adc.sample_rate_hz)
 
     def _truth(self, step: Step, t_ns: int) -> m.Truth:
         i = step.index
@@ -621,7 +645,7 @@ class FpgaEmulator:
         """The transient's sample at the step's first: the one nearest its drive phase
         (the transient counts from a step at phase 0)."""
         sig = self._signals[self._pos]
-        return round(self._phase_first * sig.L / sig.P)
+        return sig.samples_into_period(self._phase_first)
 
     def transient_samples(self) -> int:
         """Samples from the current step's first until its motion settles (all of them
@@ -676,9 +700,6 @@ class FpgaEmulator:
         self._advance()
         return out
 
-    def step(self, t_ns: int) -> list[tuple[str, m.Message, dict[str, np.ndarray] | None]]:
+    def step(self, t_ns: int) -> list[Decoded]:
         """:meth:`frames` with each raw chunk's samples as an array (tests, offline use)."""
-        return [
-            (name, msg, m.decode(payload).arrays if name == keys.RAW else None)
-            for name, msg, payload in self.frames(t_ns)
-        ]
+        return with_samples(self.frames(t_ns))

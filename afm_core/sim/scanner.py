@@ -29,12 +29,15 @@ from afm_core.sim import scan as sc
 from afm_core.sim.fpga import (
     _NO_RING,
     AdcConfig,
+    Decoded,
     Digitiser,
     Frame,
     cycle,
     orbit_truth,
     phase_table,
     step_signal,
+    whole_chunks,
+    with_samples,
 )
 
 
@@ -65,7 +68,7 @@ _WARM_HEADER = {
 
 def chunks_per_pixel(adc: AdcConfig, spec: sc.SampleSpec) -> int:
     """Whole chunks the tip dwells on a pixel."""
-    return max(1, math.ceil(spec.pixel_s * adc.sample_rate_hz / adc.chunk_samples))
+    return whole_chunks(adc, spec.pixel_s)
 
 
 class ScanEmulator:
@@ -172,11 +175,9 @@ class ScanEmulator:
     def frequency_hz(self, grid: int | None = None) -> float:
         """The drive frequency a grid point really plays (P fs / L of its buffer), Hz;
         the one playing now by default."""
-        if grid is None:
-            sig = self._signals[self._node]  # once: the status thread reads it too
-            P, L = sig.P, sig.L
-        else:
-            P, L = cycle(self._spp(grid))
+        if grid is None:  # the buffer read once: the status thread asks too
+            return self._signals[self._node].hz(self.adc.sample_rate_hz)
+        P, L = cycle(self._spp(grid))
         return P * self.adc.sample_rate_hz / L
 
     def _spp(self, grid: int) -> float:
@@ -284,7 +285,7 @@ class ScanEmulator:
                 key = (self._node, 1 if j > i else 0)
                 self._go(int(t.landing[key]), "drive", self.sample, self._phase)
                 sig = self._signals[self._node]
-                self._ring_of(key, self._node, self.sample - round(self._phase * sig.L / sig.P))
+                self._ring_of(key, self._node, self.sample - sig.samples_into_period(self._phase))
             elif j != i:
                 self.jumps += 1
                 near = t.nearest(self._node, int(t.material[self._node]), j)
@@ -444,9 +445,6 @@ class ScanEmulator:
         self._advance(n - start)
         return out
 
-    def step(self, t_ns: int) -> list[tuple[str, m.Message, dict[str, np.ndarray] | None]]:
+    def step(self, t_ns: int) -> list[Decoded]:
         """:meth:`frames` with each raw chunk's samples as an array (tests, offline use)."""
-        return [
-            (name, msg, m.decode(payload).arrays if name == keys.RAW else None)
-            for name, msg, payload in self.frames(t_ns)
-        ]
+        return with_samples(self.frames(t_ns))
