@@ -16,7 +16,8 @@ from tests.integration.test_stream import free_endpoint, start, stop
 #: the grid: below both materials' hysteresis (one orbit below ~167 kHz) to above the
 #: soft material's band (175.0-175.3 kHz)
 GRID = ["--sample-grid-hz", "165996", "175624", "332"]
-PIXEL_S = 8.0
+#: long enough for a climb on a loaded two-core machine: live, a step takes 0.05-0.8 s
+PIXEL_S = 15.0
 
 
 @pytest.mark.slow
