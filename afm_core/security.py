@@ -28,8 +28,10 @@ The rules (``access_rules``), default deny:
   periods or windows, cannot query the instrument's ``control`` queryable (its
   commands), and cannot declare a queryable of its own;
 - ``operator`` may do what ``controller`` may, and also subscribe to ``afm/*/modes`` and
-  ``afm/*/periods`` and receive them, and ask ``afm/*/drive`` (the drive frequency); it
-  cannot query ``control`` or publish either. ``controller`` cannot ask ``drive``;
+  ``afm/*/periods`` and receive them, ask ``afm/*/drive`` (the drive frequency), and
+  publish its own status (``afm/*/status/hold``: fpga_sim waits for it before a run);
+  it cannot query ``control`` or publish anything else. ``controller`` cannot ask
+  ``drive``;
 - any other session matches no subject and gets nothing.
 
 Certificates are made with ``cryptography`` (the reference Python binding of OpenSSL's
@@ -48,6 +50,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from afm_core import keys
+from afm_core.pipeline import HOLD
 
 ROLES = ("instrument", "controller", "operator")
 #: every message kind Zenoh's access control filters
@@ -113,6 +116,10 @@ def access_rules() -> dict:
     state = [f"{prefix}/*/{keys.STATE}"]
     hold_read = [f"{prefix}/*/{keys.MODES}", f"{prefix}/*/{keys.PERIODS}"]
     drive = [f"{prefix}/*/{keys.DRIVE}"]
+    # afm hold beats on its own status key (fpga_sim waits for it before a run, afm up
+    # shows it); nothing else an operator publishes goes anywhere
+    hold_status = [f"{prefix}/*/{keys.STATUS}/{HOLD.name}"]
+    status_subscriptions = [f"{prefix}/*/{keys.STATUS}/*", f"{prefix}/*/{keys.STATUS}/**"]
     controller_rules = [
         "controller-subscribe",
         "controller-receive",
@@ -186,6 +193,22 @@ def access_rules() -> dict:
                 "permission": "allow",
                 "key_exprs": drive,
             },
+            {  # and beats on its own status key: its puts in, and (so that its session
+                # sends them) the subscribers' declarations of that key out
+                "id": "operator-status",
+                "messages": ["put"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": hold_status,
+            },
+            {  # (fpga_sim and afm up subscribe to status/* and status/**: declarations,
+                # no data)
+                "id": "operator-status-interest",
+                "messages": ["declare_subscriber"],
+                "flows": ["egress"],
+                "permission": "allow",
+                "key_exprs": [*hold_status, *status_subscriptions],
+            },
         ],
         "subjects": [
             {"id": "instrument", "usernames": ["instrument"]},
@@ -203,6 +226,8 @@ def access_rules() -> dict:
                     "operator-receive",
                     "operator-ask-drive",
                     "operator-drive-reply",
+                    "operator-status",
+                    "operator-status-interest",
                 ],
                 "subjects": ["operator"],
             },

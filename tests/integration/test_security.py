@@ -139,6 +139,9 @@ def test_operator_asks_the_drive_and_reads_modes_the_controller_cannot(secured) 
     to_inst = Tap(inst, "raw", instrument=INSTRUMENT)
     pubs = {n: inst.publisher(keys.key(INSTRUMENT, n)) for n in names}
     op_raw = op.publisher(keys.key(INSTRUMENT, keys.RAW))
+    op_status = op.publisher(keys.status(INSTRUMENT, "hold"))
+    op_other = op.publisher(keys.status(INSTRUMENT, "fpga_sim"))
+    statuses = Tap(inst, f"{keys.STATUS}/*", instrument=INSTRUMENT)
 
     def published_and_read(inbox: Tap) -> bool:
         for pub in pubs.values():
@@ -154,6 +157,15 @@ def test_operator_asks_the_drive_and_reads_modes_the_controller_cannot(secured) 
     assert ctl.query(drive, b'{"drive_hz": 1.0}', timeout=3) == []
     assert op.query(keys.key(INSTRUMENT, keys.CONTROL), b'{"command": "stop"}', timeout=3) == []
     op_raw.put(b"forged by the operator")
+
+    def beat(t: Tap) -> bool:
+        op_other.put(b"forged status")
+        op_status.put(b"hold beats")
+        return t.count("status/hold") > 0
+
+    # allowed: afm hold's own status beat reaches the instrument (fpga_sim waits for it);
+    # denied: another service's status key
+    statuses.wait(beat, 20, "the operator's status/hold at the instrument")
     for pub in pubs.values():  # a last round: the links are still up
         pub.put(b"z")
     to_op.wait(lambda t: b"z" in t.payloads("modes"), 20, "the last round at the operator")
@@ -162,6 +174,7 @@ def test_operator_asks_the_drive_and_reads_modes_the_controller_cannot(secured) 
     time.sleep(0.5)
     assert asked == {keys.DRIVE: [b'{"drive_hz": 166000.0}'], keys.CONTROL: []}
     assert b"forged by the operator" not in to_inst.payloads("raw")
+    assert statuses.payloads("status/fpga_sim") == []  # another service's status: denied
     # denied: the operator received no raw data or windows (but its own), the controller
     # no modes or periods
     assert set(to_op.payloads("raw")) <= {b"forged by the operator"}

@@ -114,18 +114,27 @@ def test_operator_rules_add_modes_periods_and_drive_to_the_controllers() -> None
     drive, control = f"{p}/*/{keys.DRIVE}", f"{p}/*/{keys.CONTROL}"
     hold = {f"{p}/*/{keys.MODES}", f"{p}/*/{keys.PERIODS}"}
     status = f"{p}/*/{keys.STATUS}/**"
+    own_status = f"{p}/*/{keys.STATUS}/hold"
     extra = {("ingress", "declare_subscriber", k) for k in hold}
     extra |= {("egress", m, k) for k in hold for m in ("put", "delete")}
     extra |= {("ingress", "query", drive), ("egress", "reply", drive)}
+    # afm hold beats on its own status key (and learns who subscribes to it)
+    extra |= {("ingress", "put", own_status)}
+    extra |= {
+        ("egress", "declare_subscriber", k)
+        for k in (own_status, f"{p}/*/{keys.STATUS}/*", f"{p}/*/{keys.STATUS}/**")
+    }
     controller, operator = _grants("controller"), _grants("operator")
     assert operator == controller | extra
     assert not controller & extra  # the controller reads no modes or periods, asks no drive
     assert all(k != drive for _, _, k in controller)
-    for g in (controller, operator):  # neither commands, publishes, answers, or reads **
-        granted = {k for _, _, k in g}
-        assert control not in granted and {k for k in granted if "**" in k} == {status}
-        assert {m for f, m, _ in g if f == "ingress"} == {"declare_subscriber", "query"}
-        assert {m for f, m, _ in g if f == "egress"} == {"put", "delete", "reply"}
+    for g in (controller, operator):  # neither commands, answers, or reads **
+        read = {k for f, m, k in g if m in ("put", "delete") and f == "egress"}
+        assert control not in {k for _, _, k in g} and {k for k in read if "**" in k} == {status}
+    assert {m for f, m, _ in controller if f == "ingress"} == {"declare_subscriber", "query"}
+    assert {m for f, m, _ in controller if f == "egress"} == {"put", "delete", "reply"}
+    # what the operator may publish: its own status, nothing else
+    assert {k for f, m, k in operator if f == "ingress" and m == "put"} == {own_status}
     assert {s["id"] for s in access_rules()["subjects"]} == set(ROLES)
 
 
