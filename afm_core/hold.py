@@ -45,13 +45,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from afm_core import keys
 from afm_core import messages as m
-from afm_core.model.flags import FlagSet, Probe
+from afm_core.model.flags import HARMONICS, MODES, FlagSet, Probe, period_features
 from afm_core.model.shipped import default_manifest
 from afm_core.node import Node, Output
 from afm_core.pipeline import HOLD, Stage
 
-#: the harmonic each mode's internal resonance puts in u
-MODE_HARMONIC = {2: 6, 3: 17}
+#: the harmonic each mode's internal resonance puts in u (6:1 and 17:1)
+MODE_HARMONIC = dict(zip(MODES, HARMONICS, strict=True))
 
 
 class HoldConfig(BaseModel):
@@ -145,20 +145,6 @@ def harmonic_probe(mode: int, manifest: dict | None = None) -> Probe:
         raise ValueError(f"the manifest has no harmonic probe of mode {mode}") from None
 
 
-def period_features(arrays: dict[str, np.ndarray], orders: list[int]) -> np.ndarray:
-    """float64[P, 4]: the harmonic source's features of each period from its scalars:
-    log10 amplitude of u at harmonics 6 and 17, then of u-dot (nm/s: 2 pi f n times u's)."""
-    try:
-        j6, j17 = orders.index(6), orders.index(17)
-    except ValueError:
-        raise ValueError(f"periods without harmonics 6 and 17 (orders {orders})") from None
-    h = arrays["harmonics_nm"].astype(np.float64)
-    f = arrays["drive_frequency_hz"].astype(np.float64)
-    u6, u17 = h[:, j6], h[:, j17]
-    d6, d17 = u6 * 2 * math.pi * f * 6, u17 * 2 * math.pi * f * 17
-    return np.log10(np.stack([u6, u17, d6, d17], axis=1) + 1e-30)
-
-
 class HoldNode(Node):
     """The controller (see the module)."""
 
@@ -187,7 +173,7 @@ class HoldNode(Node):
         self._misses = 0
         self._goal: float | None = None  # where a walk goes (measuring on the way)
         self._hold_at: Measurement | None = None
-        self.held_since_sample: int | None = None
+        self._prev: Measurement | None = None  # the last measurement while lost
 
     # --- the drive -----------------------------------------------------------------
     def take_request(self) -> float | None:
@@ -247,7 +233,7 @@ class HoldNode(Node):
         if before is not None and self.runs.run != before:  # a new run: read the drive again
             self.counters["runs"] += 1
             self.doing, self._goal, self._climb = "reading", None, []
-            self.known, self._hold_at, self.held_since_sample = [], None, None  # another sample
+            self.known, self._hold_at = [], None  # perhaps another sample
             if self.asked is None:
                 self.want = math.nan
         if self.asked is not None or self.want is not None or self.doing == "reading":
@@ -293,7 +279,7 @@ class HoldNode(Node):
             self._skip_to = 0.0  # measure on (a new frequency resets it)
             self.counters["measurements"] += 1
             self.last = meas
-            self._decide(meas, int(start[use[-1]]))
+            self._decide(meas)
         return []
 
     # --- deciding ----------------------------------------------------------------------
@@ -304,12 +290,11 @@ class HoldNode(Node):
         self.counters["climbs_from_floor"] += 1
         self._ask(self.floor_hz)
 
-    def _hold(self, meas: Measurement, sample: int) -> None:
+    def _hold(self, meas: Measurement) -> None:
         self.doing = "hold"
         self._misses = 0
         self._hold_at = meas
         self._goal = None
-        self.held_since_sample = sample
         self.counters["holds"] += 1
         f = meas.drive_hz
         rest = [k for k in self.known if not self._near(k[0], f)]
@@ -322,7 +307,7 @@ class HoldNode(Node):
             for hz, r, _ in self.known
         )
 
-    def _decide(self, meas: Measurement, sample: int) -> None:
+    def _decide(self, meas: Measurement) -> None:
         c = self.config
         if self.doing == "walk":  # to a goal on the branch, measuring on the way
             if self._goal is not None and not self._near(meas.drive_hz, self._goal):
@@ -335,14 +320,14 @@ class HoldNode(Node):
                 step = self.grid_hz if self._goal > meas.drive_hz else -self.grid_hz
                 self._ask(meas.drive_hz + step)
                 return
-            self._hold(meas, sample)
+            self._hold(meas)
             return
         if self.doing == "climb":
             prev = self._climb[-1] if self._climb else None
             self._climb.append(meas)
             if self._known_here(meas):
                 self.counters["reacquired_known"] += 1
-                self._hold(meas, sample)
+                self._hold(meas)
                 return
             best = max(self._climb, key=lambda x: x.ratio)
             if prev is not None and meas.amplitude_nm < c.fall_fraction * prev.amplitude_nm:
@@ -372,7 +357,7 @@ class HoldNode(Node):
                 self.doing, self._goal = "walk", best.drive_hz
                 self._climb = [meas]
                 if self._near(meas.drive_hz, best.drive_hz):
-                    self._hold(meas, sample)
+                    self._hold(meas)
                 else:
                     self._ask(meas.drive_hz - self.grid_hz)
                 return
@@ -382,7 +367,7 @@ class HoldNode(Node):
             self.doing = "walk"
             self._climb = [meas]
             if self._goal is None or self._near(meas.drive_hz, self._goal):
-                self._hold(meas, sample)
+                self._hold(meas)
                 return
             self._ask(meas.drive_hz + self.grid_hz)
             return
@@ -397,7 +382,6 @@ class HoldNode(Node):
             if self._misses < c.lost_after:
                 return
             self.counters["lost"] += 1
-            self.held_since_sample = None
             self.doing, self._prev = "steady", meas
             return
         if self.doing == "steady":  # lost: wait for the ring to end before judging
@@ -406,7 +390,7 @@ class HoldNode(Node):
             self._prev = meas
             if meas.ratio >= c.lost_fraction * ref.ratio:
                 self.counters["regained"] += 1
-                self._hold(meas, sample)
+                self._hold(meas)
                 return
             if abs(meas.amplitude_nm - prev.amplitude_nm) > c.steady_fraction * meas.amplitude_nm:
                 return
@@ -418,8 +402,6 @@ class HoldNode(Node):
             self._climb = [meas]
             self.counters["climbs_on_branch"] += 1
             self._ask(meas.drive_hz + self.grid_hz)
-
-    _prev: Measurement | None = None
 
     # --- reporting -----------------------------------------------------------------
     def gauges(self) -> dict[str, float]:

@@ -38,7 +38,7 @@ from afm_core import keys
 from afm_core import messages as m
 from afm_core.about import software_version
 from afm_core.features.node import FeaturizerNode
-from afm_core.hold import HoldConfig, HoldNode
+from afm_core.hold import MODE_HARMONIC, HoldConfig, HoldNode
 from afm_core.sim import scan as sc
 from afm_core.sim.fpga import AdcConfig, transient_tolerance_nm
 from afm_core.sim.params import SimParams, preset
@@ -243,7 +243,9 @@ def first_material_frequency(table: sc.ScanTable, mode: int) -> int:
     """The grid frequency best for the first material alone: the middle of the longest
     run of frequencies where its forward-swept orbit (the branch a climb from below
     follows) has the mode active."""
-    sweep_active = table.rule.active_steps(table.sweeps[0])[: table.omega.shape[0], mode - 2]
+    # the forward sweep's orbit at grid i is its step i: a node of its own at every i
+    fwd = np.flatnonzero((table.material == 0) & (table.step == table.grid))
+    sweep_active = table.active[fwd[np.argsort(table.grid[fwd])], mode - 2]
     best, run, start, best_start = 0, 0, 0, 0
     for i, a in enumerate(sweep_active):
         run = run + 1 if a else 0
@@ -391,7 +393,7 @@ def figure(table: sc.ScanTable, runs: dict[str, ScanRun], mode: int, path: str) 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = {2: 6, 3: 17}[mode]
+    n = MODE_HARMONIC[mode]
     f = table.omega[table.grid] * table.f0_hz / 1e3
     spec = np.fft.rfft(table.orbit_nm.astype(np.float64), axis=1)
     r = np.abs(spec[:, n]) / np.abs(spec[:, 1])

@@ -83,6 +83,21 @@ def harmonic_features(coefficients: np.ndarray) -> np.ndarray:
     return np.log10(np.abs(coefficients) + 1e-30)
 
 
+def period_features(arrays: dict[str, np.ndarray], orders: list[int]) -> np.ndarray:
+    """float64[P, 4]: the ``harmonic`` source's features of each period from the
+    featurizer's scalars (``periods``: amplitudes of u at ``orders`` of the drive) rather
+    than a window's DFT: log10 amplitude of u at HARMONICS, then of u-dot (nm/s: 2 pi f n
+    times u's, as the windows' derivative channel has it)."""
+    try:
+        cols = [orders.index(n) for n in HARMONICS]
+    except ValueError:
+        raise ValueError(f"periods without harmonics 6 and 17 (orders {orders})") from None
+    u = arrays["harmonics_nm"][:, cols].astype(np.float64)
+    f = arrays["drive_frequency_hz"].astype(np.float64)[:, None]
+    rate = u * (2 * np.pi * f * np.asarray(HARMONICS, dtype=np.float64))
+    return harmonic_features(np.concatenate([u, rate], axis=1))
+
+
 def ptp_features(x: np.ndarray) -> np.ndarray:
     """log10 peak-to-peak of u, (..., 1)."""
     return np.log10(np.ptp(x[..., 0], axis=-1) + 1e-30)[..., None]

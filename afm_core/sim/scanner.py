@@ -213,17 +213,27 @@ class ScanEmulator:
     #: the most the rings read at the ADC's samples may hold, bytes
     CACHE_BYTES = 192 << 20
 
-    def _adc_ring(self, key: tuple[int, int], ring: sc.Ring, node: int) -> np.ndarray:
-        """``ring`` at ``node``'s ADC samples from phase 0 (int16, its scale): read once
-        a transition and kept (a chunk then adds a slice of it, as the sweep player
-        does; reading 250 points a period at every sample costs 0.5-0.9 ms a chunk)."""
+    def _adc_rate(self, key: tuple[int, int]) -> float:
+        """Ring points a sample of transition ``key``'s ring, played on the node it lands
+        on (the key names it: no caller can pair a ring with another node's rate)."""
+        node = int(self.table.landing[key])
+        return sc.RING_POINTS / self._spp(int(self.table.grid[node]))
+
+    def _adc_samples(self, key: tuple[int, int]) -> int:
+        """Samples transition ``key``'s ring lasts at the ADC's rate."""
+        return int((self.table.rings[key].samples.shape[0] - 1) / self._adc_rate(key)) + 1
+
+    def _adc_ring(self, key: tuple[int, int]) -> np.ndarray:
+        """Transition ``key``'s ring at its node's ADC samples from phase 0 (int16, its
+        scale): read once a transition and kept (a chunk then adds a slice of it, as the
+        sweep player does; reading 250 points a period at every sample costs 0.5-0.9 ms
+        a chunk)."""
         got = self._cache.get(key)
         if got is not None:
             self._cache.move_to_end(key)
             return got
-        rate = sc.RING_POINTS / self._spp(int(self.table.grid[node]))
-        out = np.empty(int((ring.samples.shape[0] - 1) / rate) + 1, np.int16)
-        out = out[: sc.upsample(ring.samples, 0.0, rate, out)]
+        out = np.empty(self._adc_samples(key), np.int16)
+        out = out[: sc.upsample(self.table.rings[key].samples, 0.0, self._adc_rate(key), out)]
         self._cache[key] = out
         self._cache_bytes += out.nbytes
         while self._cache_bytes > self.CACHE_BYTES and len(self._cache) > 1:
@@ -237,27 +247,22 @@ class ScanEmulator:
         transitions read on the clock ran at 0.4-0.7x real time, one read (2.5 ms) a
         step."""
         t = self.table
-        order = sorted(t.rings, key=lambda key: (key[1] != 1, key[1] == 0, key))
-        for key in order:
-            ring = t.rings[key]
-            if ring.periods == 0:
+        for key in sorted(t.rings, key=lambda key: (key[1] != 1, key[1] == 0, key)):
+            if t.rings[key].periods == 0:
                 continue
-            node = int(t.landing[key])
-            rate = sc.RING_POINTS / self._spp(int(t.grid[node]))
-            need = 2 * (int((ring.samples.shape[0] - 1) / rate) + 1)
-            if self._cache_bytes + need > self.CACHE_BYTES:
+            if self._cache_bytes + 2 * self._adc_samples(key) > self.CACHE_BYTES:
                 break
-            self._adc_ring(key, ring, node)
+            self._adc_ring(key)
 
-    def _ring_of(self, key: tuple[int, int] | None, node: int, first: int) -> None:
-        """Add transition ``key``'s ring (onto ``node``), its sample 0 at ``first``; the
-        rings already playing go on (their sum is the motion's deviation, to first
-        order: so a change made while the last still rings is continuous)."""
+    def _ring_of(self, key: tuple[int, int] | None, first: int) -> None:
+        """Add transition ``key``'s ring, its sample 0 at ``first``; the rings already
+        playing go on (their sum is the motion's deviation, to first order: so a change
+        made while the last still rings is continuous)."""
         ring = self.table.rings.get(key) if key is not None else None
         if ring is None or ring.periods == 0:
             return
-        adc = self._adc_ring(key, ring, node)
-        self._rings.append(_Playing(adc, first, ring.scale * self.adc_side.counts_per_nm,
+        self._rings.append(_Playing(self._adc_ring(key), first,
+                                    ring.scale * self.adc_side.counts_per_nm,
                                     ring.settles))  # fmt: skip
 
     def _go(self, node: int, cause: str, at_sample: int, phase: float) -> None:
@@ -285,7 +290,7 @@ class ScanEmulator:
                 key = (self._node, 1 if j > i else 0)
                 self._go(int(t.landing[key]), "drive", self.sample, self._phase)
                 sig = self._signals[self._node]
-                self._ring_of(key, self._node, self.sample - sig.samples_into_period(self._phase))
+                self._ring_of(key, self.sample - sig.samples_into_period(self._phase))
             elif j != i:
                 self.jumps += 1
                 near = t.nearest(self._node, int(t.material[self._node]), j)
@@ -311,7 +316,7 @@ class ScanEmulator:
         old = self._signals[self._node]
         phase = old.phase_at((self._at + k) % old.L)
         self._go(node, "pixel", self.sample + k, phase)
-        self._ring_of(key, node, self.sample + k)
+        self._ring_of(key, self.sample + k)
         # the pixel, and its truth, begin with the chunk: the tip meets the new material
         # at its next contact, which the first period start precedes
         self._state_first = self.sample

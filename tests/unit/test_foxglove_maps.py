@@ -15,65 +15,20 @@ from afm_core import foxglove_views as views
 from afm_core import keys
 from afm_core import messages as m
 from services import foxglove as bridge_mod
-
-NX, NY = 4, 3
-L = 10_000  # samples a pixel
-PERIODS = 10  # periods a pixel, 1000 samples apart
-EMPTY = (1, 1)  # the pixel without periods
-DRIVE = (0, 1)  # the pixel whose drive changes a quarter of the way in: 170 kHz, mode 2
-
-
-def env(run: str = "scan1", seq: int = 0) -> dict:
-    return dict(instrument="sim0", run_id=run, seq=seq, t_ns=10**18 + seq)
-
-
-def truth(
-    first: int,
-    n: int,
-    x: int = -1,
-    y: int = -1,
-    cause: str = "pixel",
-    f_hz: float = 160e3,
-    mode2: bool = False,
-    run: str = "scan1",
-    seq: int = 0,
-) -> m.Truth:
-    return m.Truth.make(
-        **env(run, seq),
-        step=seq,
-        direction=1,
-        repeat=0,
-        first_sample=first,
-        n_samples=n,
-        drive_frequency_hz=f_hz,
-        omega=1.0,
-        rms_q_nm=[1.0, 0.1, 0.01],
-        ratio_q2=0.1,
-        ratio_q3=0.01,
-        amplitude_nm=10.0,
-        min_gap_nm=0.5,
-        indentation_nm=0.0,
-        period=1,
-        mode2_active=mode2,
-        mode3_active=False,
-        rule="r",
-        cause=cause,
-        pixel_x=x,
-        pixel_y=y,
-        material=("soft" if x >= 2 else "stiff") if x >= 0 else "",
-    )
-
-
-def scan_truths(run: str = "scan1") -> list[m.Truth]:
-    out = []
-    for y in range(NY):
-        for x in range(NX):
-            first = (y * NX + x) * L
-            out.append(truth(first, L, x, y, run=run, seq=len(out)))
-            if (x, y) == DRIVE:
-                q = L // 4
-                out.append(truth(first + q, L - q, x, y, "drive", 170e3, True, run, len(out)))
-    return out
+from tests.synthetic_scan import (
+    DRIVE,
+    EMPTY,
+    NX,
+    NY,
+    PERIODS,
+    L,
+    amplitude_of,
+    env,
+    h6_of,
+    scan_truths,
+    truth,
+)
+from tests.synthetic_scan import periods as scan_periods
 
 
 def run_start(run: str = "scan1", scan: bool = True, pixels=(NX, NY)) -> m.RunStart:
@@ -91,49 +46,12 @@ def run_stop(run: str = "scan1") -> m.RunStop:
     return m.RunStop.make(**env(run), status="completed", chunks=1, samples=NX * NY * L)
 
 
-def amplitude_of(x: int, y: int) -> float:
-    return 10.0 + y * NX + x
-
-
-def h6_of(x: int, y: int) -> float:
-    return 0.5 if x >= 2 else 0.1
-
-
 def periods(
     pixels=None, run: str = "scan1", orders=(1, 2, 6, 17)
 ) -> tuple[m.PeriodScalars, dict[str, np.ndarray]]:
     """PERIODS periods in each of ``pixels`` (default: every pixel but EMPTY), as the
     bridge receives them: encoded and decoded."""
-    if pixels is None:
-        pixels = [(x, y) for y in range(NY) for x in range(NX) if (x, y) != EMPTY]
-    start, amp, h6 = [], [], []
-    for x, y in pixels:
-        for k in range(PERIODS):
-            start.append((y * NX + x) * L + 1000 * k + 0.25)
-            amp.append(amplitude_of(x, y) + (k - 4.5) * 0.1)  # mean: amplitude_of
-            h6.append(h6_of(x, y))
-    n = len(start)
-    h = np.zeros((n, len(orders)), np.float32)
-    for j, o in enumerate(orders):
-        h[:, j] = h6 if o == 6 else {1: 5.0, 2: 0.3, 17: 0.02}[o]
-    msg = m.PeriodScalars.make(
-        **env(run),
-        source_seq=0,
-        n_periods=n,
-        sample_rate_hz=25e6,
-        harmonic_orders=list(orders),
-        cut="drive_phase",
-    )
-    f32 = np.zeros(n, np.float32)
-    arrays = {
-        "period_index": np.arange(n),
-        "start_sample": np.array(start),
-        "drive_frequency_hz": np.full(n, 160e3),
-        "amplitude_nm": np.array(amp, np.float32),
-        "min_deflection_nm": f32,
-        "mean_deflection_nm": f32,
-        "harmonics_nm": h,
-    }
+    msg, arrays = scan_periods(pixels, run, orders)
     d = m.decode(m.encode(msg, arrays), expect=m.PeriodScalars)
     return d.msg, d.arrays
 

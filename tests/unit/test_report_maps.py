@@ -12,21 +12,20 @@ import pytest
 from afm_core import keys
 from afm_core import messages as m
 from replay import maps, mcap_io, report
+from tests import synthetic_scan as scan
+from tests.synthetic_scan import DRIVE, EMPTY, NX, NY, PERIODS, L, amplitude_of, h6_of
 
-NX, NY = 4, 3
-L = 10_000  # samples a pixel
-PERIODS = 10  # periods a pixel, 1000 samples apart
-EMPTY = (1, 1)  # the pixel without periods
-DRIVE = (0, 1)  # the pixel whose drive changes a quarter of the way in
 PNG = b"\x89PNG\r\n\x1a\n"
+MATERIALS = ("silicon", "polymer")  # material 1 on the right half
+T0 = 1_000
 
 
 def env(seq: int = 0) -> dict:
-    return dict(instrument="sim0", run_id="scan1", seq=seq, t_ns=1_000 + seq)
+    return scan.env("scan1", seq, T0)
 
 
 def material_of(x: int, y: int) -> str:
-    return "polymer" if x >= 2 else "silicon"  # material 1 on the right half
+    return MATERIALS[x >= 2]
 
 
 def truth(
@@ -39,88 +38,17 @@ def truth(
     mode2: bool = False,
     seq: int = 0,
 ) -> m.Truth:
-    return m.Truth.make(
-        **env(seq),
-        step=seq,
-        direction=1,
-        repeat=0,
-        first_sample=first,
-        n_samples=n,
-        drive_frequency_hz=f_hz,
-        omega=1.0,
-        rms_q_nm=[1.0, 0.1, 0.01],
-        ratio_q2=0.1,
-        ratio_q3=0.01,
-        amplitude_nm=10.0,
-        min_gap_nm=0.5,
-        indentation_nm=0.0,
-        period=1,
-        mode2_active=mode2,
-        mode3_active=False,
-        rule="r",
-        cause=cause,
-        pixel_x=x,
-        pixel_y=y,
-        material=material_of(x, y) if x >= 0 else "",
-    )
+    return scan.truth(first, n, x, y, cause, f_hz, mode2, seq=seq, materials=MATERIALS, t0=T0)
 
 
 def scan_truths() -> list[m.Truth]:
     """A truth at every pixel's start, raster order; one drive change in DRIVE."""
-    out = []
-    for y in range(NY):
-        for x in range(NX):
-            first = (y * NX + x) * L
-            out.append(truth(first, L, x, y, seq=len(out)))
-            if (x, y) == DRIVE:
-                q = L // 4
-                out.append(truth(first + q, L - q, x, y, "drive", 170e3, True, seq=len(out)))
-    return out
-
-
-def amplitude_of(x: int, y: int) -> float:
-    return 10.0 + y * NX + x
-
-
-def h6_of(x: int, y: int) -> float:
-    return 0.5 if material_of(x, y) == "polymer" else 0.1
+    return scan.scan_truths(materials=MATERIALS, t0=T0)
 
 
 def scan_periods(orders=(1, 2, 6, 17)) -> tuple[m.PeriodScalars, dict[str, np.ndarray]]:
     """PERIODS periods in every pixel but EMPTY, amplitude and 6th harmonic by pixel."""
-    start, amp, h6 = [], [], []
-    for y in range(NY):
-        for x in range(NX):
-            if (x, y) == EMPTY:
-                continue
-            for k in range(PERIODS):
-                start.append((y * NX + x) * L + 1000 * k + 0.25)
-                amp.append(amplitude_of(x, y) + (k - 4.5) * 0.1)  # mean: amplitude_of
-                h6.append(h6_of(x, y))
-    n = len(start)
-    h = np.zeros((n, len(orders)), np.float32)
-    for j, o in enumerate(orders):
-        h[:, j] = {1: 5.0, 2: 0.3, 6: 0.0, 17: 0.02}[o]
-        if o == 6:
-            h[:, j] = h6
-    msg = m.PeriodScalars.make(
-        **env(),
-        source_seq=0,
-        n_periods=n,
-        sample_rate_hz=250e6,
-        harmonic_orders=list(orders),
-        cut="drive_phase",
-    )
-    f32 = np.zeros(n, np.float32)
-    return msg, {
-        "period_index": np.arange(n),
-        "start_sample": np.array(start),
-        "drive_frequency_hz": np.full(n, 160e3),
-        "amplitude_nm": np.array(amp, np.float32),
-        "min_deflection_nm": f32,
-        "mean_deflection_nm": f32,
-        "harmonics_nm": h,
-    }
+    return scan.periods(orders=orders, sample_rate_hz=250e6, t0=T0)
 
 
 def flags(n: int, active: list[bool]) -> m.ModeFlags:
